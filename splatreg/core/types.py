@@ -160,7 +160,9 @@ def _check_float_array(x, name: str, shape_desc: str, ndim: int | tuple[int, ...
         raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
     if not _is_traced(x):
         xv = np.asarray(x)
-        if xv.size and not np.all(np.isfinite(xv)):
+        # fast path: a finite sum means no NaN/Inf (an overflowing sum falls through to the
+        # exact per-element check)
+        if xv.size and not np.isfinite(xv.sum(dtype=np.float64)) and not np.all(np.isfinite(xv)):
             bad = int(np.size(xv) - np.count_nonzero(np.isfinite(xv)))
             raise ValueError(f"{name}: contains {bad} non-finite value(s) (NaN or Inf)")
     return x
@@ -222,11 +224,12 @@ def validate_gaussians(g, name: str = "gaussians", *, require_nonempty: bool = T
                     f"{name}.extras[{k!r}]: expected leading length {n}, got {np.shape(v)}"
                 )
     if not _is_traced(quats) and n:
-        qn = np.linalg.norm(np.asarray(quats, dtype=np.float64), axis=-1)
-        if np.any(qn <= 1e-12):
+        qv = np.asarray(quats)
+        qn = np.einsum("ij,ij->i", qv, qv, dtype=np.float64)
+        if np.any(qn <= 1e-24):
             raise ValueError(
-                f"{name}.quats: {int(np.sum(qn <= 1e-12))} zero-norm quaternion(s) "
-                f"(first at row {int(np.argmax(qn <= 1e-12))})"
+                f"{name}.quats: {int(np.sum(qn <= 1e-24))} zero-norm quaternion(s) "
+                f"(first at row {int(np.argmax(qn <= 1e-24))})"
             )
     if not g.log_scales and not _is_traced(scales) and n:
         neg = np.asarray(scales) < 0
