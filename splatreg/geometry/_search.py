@@ -1,0 +1,89 @@
+"""Chunked evaluation and exact brute-force k-nearest search (private kernels).
+
+:func:`map_chunks` runs a row-block function over the leading axis with ``lax.map`` so the
+peak intermediate is ``(chunk_size, M)``, never ``(N, M)``. :func:`knn_brute` is the exact
+chunked ``cdist`` + ``top_k`` scan the truncated SDF field falls back to when no
+:class:`splatreg.spatial_index.SpatialIndex` is supplied.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+__all__ = ["map_chunks", "knn_brute", "pairwise_sq_dists"]
+
+
+def map_chunks(fn, xs, chunk_size: int):
+    """Apply ``fn`` (a function of row blocks ``xs``) over the leading axis in blocks.
+
+    ``xs`` is a tuple of arrays sharing the leading length ``N``. Rows are padded (by repeating
+    the last row) to a multiple of ``chunk_size``, processed with ``lax.map`` one block at a
+    time, and the padding is cut off again. ``fn`` must return a pytree of arrays whose leading
+    axis is the block's row count. ``N == 0`` returns correctly shaped empty outputs.
+    """
+    n = int(xs[0].shape[0])
+    chunk = max(1, int(chunk_size))
+    if n == 0:
+        probe = jax.eval_shape(fn, tuple(jnp.zeros((1,) + x.shape[1:], x.dtype) for x in xs))
+        return jax.tree_util.tree_map(lambda s: jnp.zeros((0,) + s.shape[1:], s.dtype), probe)
+    if n <= chunk:
+        return fn(tuple(xs))
+    n_blocks = -(-n // chunk)
+    pad = n_blocks * chunk - n
+
+    def block(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0) if pad else x
+        return x.reshape((n_blocks, chunk) + x.shape[1:])
+
+    out = lax.map(fn, tuple(block(x) for x in xs))
+    return jax.tree_util.tree_map(lambda y: y.reshape((n_blocks * chunk,) + y.shape[2:])[:n], out)
+
+
+def pairwise_sq_dists(queries, anchors):
+    """``(Q, M)`` squared distances by direct differences (not the cancelling expansion)."""
+    return jnp.sum((queries[:, None, :] - anchors[None, :, :]) ** 2, axis=-1)
+
+
+def knn_brute(anchors, queries, k: int, *, anchor_mask=None, chunk_size: int = 2048):
+    """Exact k nearest anchors of every query by a chunked brute-force scan.
+
+    Args:
+      anchors: ``(M, 3)`` points searched.
+      queries: ``(Q, 3)`` query points (same dtype as ``anchors``).
+      k: neighbours per query (static); must satisfy ``1 <= k <= M``.
+      anchor_mask: optional ``(M,)`` bool; ``False`` anchors are never returned ahead of a
+        valid one (they sort last with distance ``inf``).
+      chunk_size: queries per block; peak memory is ``(chunk_size, M)``.
+
+    Returns:
+      ``(idx, dist)``: ``(Q, k)`` int32 anchor indices and Euclidean distances, sorted
+      nearest-first (ties keep the lower index first, as ``lax.top_k`` does).
+    """
+    m = int(anchors.shape[0])
+    if not 1 <= int(k) <= m:
+        raise ValueError(f"k: expected 1 <= k <= {m} (the anchor count), got {k}")
+    valid = None if anchor_mask is None else jnp.asarray(anchor_mask, bool)
+
+    def block(xs):
+        (q,) = xs
+        d2 = pairwise_sq_dists(q, anchors)
+        if valid is not None:
+            d2 = jnp.where(valid[None, :], d2, jnp.inf)
+        neg, idx = lax.top_k(-d2, int(k))
+        return idx.astype(jnp.int32), jnp.sqrt(-neg)
+
+    return map_chunks(block, (queries,), chunk_size)
+
+
+def _as_int(x, name: str) -> int:
+    """Concrete positive Python int from ``x`` (used by the shell-side size arguments)."""
+    try:
+        ok = not isinstance(x, (bool, np.bool_)) and int(x) == x and int(x) >= 1
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name}: expected a positive integer, got {x!r}")
+    return int(x)

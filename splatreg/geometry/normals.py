@@ -1,0 +1,157 @@
+"""Anchor normals: k-NN PCA plus a consistent outward orientation.
+
+:func:`estimate_anchor_normals` is what :func:`splatreg.geometry.gaussian_sdf.gaussian_sdf` calls
+when no normals are given. It runs once per target (outside any solver loop):
+
+1. **Neighbours.** The ``knn`` nearest anchors of every anchor (the anchor itself included):
+   through a prebuilt :class:`splatreg.spatial_index.SpatialIndex` when ``index`` is given,
+   otherwise an exact ``scipy.spatial.cKDTree`` query (scipy ships with jax).
+2. **PCA** (:func:`pca_normals`, a jit-able kernel): the unit eigenvector of the smallest
+   eigenvalue of each neighbourhood's covariance. Its sign is arbitrary.
+3. **Orientation** (``orient=``):
+
+   * ``"propagate"`` (default) — Hoppe-style consistency: a minimum spanning tree over the
+     symmetric k-NN graph with edge cost ``1 - |n_i . n_j|`` (so signs travel across nearly
+     parallel neighbours first), signs propagated from a root along the tree, then one sign per
+     connected component chosen so that ``sum_i n_i . (p_i - c) >= 0`` with ``c`` the centroid
+     of all points. For a closed surface that sum approximates the flux integral
+     ``∮ (p - c) . n dA = 3 * volume > 0`` (divergence theorem), which holds for any ``c`` and any
+     closed shape, star-shaped or not (spheres, boxes, tori): the normals come out outward.
+   * ``"centroid"`` — each normal independently points away from the centroid
+     (:func:`orient_away_from`). Exact for star-shaped closed shapes, wrong on the
+     centroid-facing side of non-star-shaped ones (the inner wall of a torus).
+
+Limits: orientation is only as good as the sampling. Thin sheets whose two sides fall in one
+k-NN neighbourhood can let the propagation jump sides; an open scan has no inside, so the
+per-component sign is then the centroid heuristic (normals facing away from the centroid on
+balance), which a caller with a viewpoint should override. Fewer than 3 points give an
+arbitrary (but unit) PCA normal.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core.types import Gaussians, validate_points
+from splatreg.geometry._search import _as_int
+
+__all__ = ["estimate_anchor_normals", "pca_normals", "orient_away_from"]
+
+_ORIENT = ("propagate", "centroid")
+_MST_EPS = 1e-6  # keeps every MST edge cost strictly positive (csgraph drops zero entries)
+
+
+@jax.jit
+def pca_normals(points, neighbour_idx):
+    """Unit PCA normals from neighbour lists (jit-able kernel).
+
+    Args:
+      points: ``(M, 3)`` positions.
+      neighbour_idx: ``(M, k)`` integer indices into ``points`` (each row the neighbourhood of
+        that point, usually including itself).
+
+    Returns:
+      ``(M, 3)`` unit eigenvectors of the smallest eigenvalue of each neighbourhood's covariance,
+      in ``points``' dtype, with arbitrary sign.
+    """
+    nb = points[neighbour_idx]
+    x = nb - jnp.mean(nb, axis=1, keepdims=True)
+    cov = jnp.einsum("mki,mkj->mij", x, x, precision=jax.lax.Precision.HIGHEST) / nb.shape[1]
+    _, vecs = jnp.linalg.eigh(cov)
+    n = vecs[:, :, 0]
+    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+
+
+@jax.jit
+def orient_away_from(points, normals, center):
+    """Flip each normal so that ``n . (p - center) >= 0`` (jit-able kernel)."""
+    s = jnp.sum(normals * (points - center), axis=-1)
+    return jnp.where((s < 0)[:, None], -normals, normals)
+
+
+def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = "propagate"):
+    """Outward unit normals for a set of anchors by k-NN PCA (see the module docstring).
+
+    Args:
+      points: ``(M, 3)`` anchor positions, or a :class:`~splatreg.core.types.Gaussians` (its
+        means are used).
+      knn: neighbourhood size including the point itself (clamped to ``M``); must be >= 3.
+      index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over exactly these
+        points, serving the neighbour search (same neighbours as the default exact KD-tree).
+      orient: ``"propagate"`` (default, consistent over each connected k-NN component, outward on
+        closed shapes) or ``"centroid"`` (each normal away from the centroid).
+
+    Returns:
+      ``(M, 3)`` unit normals (a JAX array) in ``points``' floating dtype.
+
+    Raises:
+      ValueError: malformed or empty ``points``, ``knn < 3``, or an unknown ``orient``.
+    """
+    pts = points.means if isinstance(points, Gaussians) else points
+    pts = validate_points(pts, "points", allow_empty=False)
+    knn = _as_int(knn, "knn")
+    if knn < 3:
+        raise ValueError(f"knn: a PCA normal needs at least 3 neighbours, got knn={knn}")
+    if orient not in _ORIENT:
+        raise ValueError(f"orient: expected one of {_ORIENT}, got {orient!r}")
+    pts_j = jnp.asarray(pts)
+    m = int(pts_j.shape[0])
+    k = min(knn, m)
+    idx = _neighbours(pts_j, k, index)
+    normals = pca_normals(pts_j, jnp.asarray(idx))
+    if orient == "centroid":
+        return orient_away_from(pts_j, normals, jnp.mean(pts_j, axis=0))
+    signs = _propagated_signs(np.asarray(pts_j, np.float64), np.asarray(normals, np.float64), idx)
+    return normals * jnp.asarray(signs, normals.dtype)[:, None]
+
+
+def _neighbours(pts, k: int, index) -> np.ndarray:
+    """``(M, k)`` int64 k-nearest-neighbour indices of every point among the points."""
+    if index is not None:
+        idx, _ = index.knn(pts, k)
+        return np.asarray(idx, np.int64)
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(pts, np.float64)
+    _, idx = cKDTree(p).query(p, k=k)
+    return np.asarray(idx, np.int64).reshape(len(p), k)
+
+
+def _propagated_signs(p: np.ndarray, n: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Per-point signs (+-1) making the normals consistent per component and outward on balance."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    m = len(p)
+    rows = np.repeat(np.arange(m), idx.shape[1])
+    cols = idx.reshape(-1)
+    keep = rows != cols
+    rows, cols = rows[keep], cols[keep]
+    cost = 1.0 - np.abs(np.einsum("ij,ij->i", n[rows], n[cols])) + _MST_EPS
+    graph = coo_matrix((cost, (rows, cols)), shape=(m, m)).tocsr()
+    graph = graph.maximum(graph.T)
+    tree = minimum_spanning_tree(graph)
+    tree = (tree + tree.T).tocsr()
+    n_comp, labels = connected_components(tree, directed=False)
+    sign_list = [1.0] * m
+    _, roots = np.unique(labels, return_index=True)
+    sizes = np.bincount(labels, minlength=n_comp)
+    for root in roots[sizes[labels[roots]] > 1]:
+        order, pred = breadth_first_order(tree, int(root), directed=False, return_predecessors=True)
+        _propagate_along(order, pred, n, sign_list)
+    signs = np.asarray(sign_list)
+    flux = np.einsum("ij,ij->i", n, p - p.mean(axis=0)) * signs
+    comp_flux = np.bincount(labels, weights=flux, minlength=n_comp)
+    return np.where(comp_flux[labels] < 0, -signs, signs)
+
+
+def _propagate_along(order: np.ndarray, pred: np.ndarray, n: np.ndarray, signs: list):
+    """Walk a BFS order: each child takes its parent's sign times the sign of their normal dot."""
+    children = order[1:]
+    parents = pred[children]
+    rel = np.where(np.einsum("ij,ij->i", n[children], n[parents]) < 0, -1.0, 1.0).tolist()
+    for child, parent, r in zip(children.tolist(), parents.tolist(), rel):
+        signs[child] = signs[parent] * r  # parents precede children in BFS order
