@@ -253,6 +253,8 @@ def _add_demo(sub) -> None:
                    help="position noise, fraction of the bbox diagonal")
     p.add_argument("--outliers", type=_fraction, default=0.0, help="outlier fraction of source")
     p.add_argument("--crop", type=_fraction, default=0.0, help="fraction of source cut away")
+    p.add_argument("--no-register", action="store_true",
+                   help="only write the pair (skip the registration and merge)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=cmd_demo)
 
@@ -261,14 +263,32 @@ def cmd_demo(args) -> int:
     report = run_demo(args.out, n=args.n, seed=args.seed, shape=args.shape,
                       rotation_deg=args.rotation_deg, transform=args.transform, scale=args.scale,
                       noise=args.noise, outliers=args.outliers, crop=args.crop)
-    print(json.dumps(report, indent=2) if args.json else format_demo(report))
+    text = format_demo(report)
+    if not args.no_register:
+        from splatreg.cli_register import format_registration, register_demo
+
+        report = register_demo(report, Path(args.out), transform=args.transform, quiet=args.json)
+        text += "\n" + format_registration(report)
+    print(json.dumps(report, indent=2) if args.json else text)
     return 0
 
 
 # --------------------------------------------------------------------------- entry point
 
 #: subcommand registrars, in ``--help`` order
-COMMANDS = [_add_info, _add_demo]
+def _add_align(sub) -> None:
+    from splatreg.cli_register import add_align
+
+    add_align(sub)
+
+
+def _add_merge(sub) -> None:
+    from splatreg.cli_register import add_merge
+
+    add_merge(sub)
+
+
+COMMANDS = [_add_info, _add_demo, _add_align, _add_merge]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -105,11 +105,16 @@ def test_demo_writes_pair_with_reported_ground_truth(capsys, tmp_path):
     assert np.abs(S.get_shape("asymmetric").sdf(back)).max() < 1e-5
     saved = json.loads((out_dir / "ground_truth.json").read_text())
     assert saved["T_gt"] == rep["T_gt"]
+    # the demo registers and merges the pair end to end
+    e = rep["registration"]["error"]
+    assert e["rot_deg"] < 1.0 and e["scale_err"] < 0.01, e
+    assert (out_dir / "fused.ply").exists() and (out_dir / "aligned.ply").exists()
+    assert 0 < rep["n_fused"] < rep["n_target"] + rep["n_source"]
 
 
 def test_demo_text_report(capsys, tmp_path):
     rc, out, _ = run(capsys, "demo", "--out", str(tmp_path), "--n", "800", "--rotation-deg",
-                     "12.5", "--crop", "0.25")
+                     "12.5", "--crop", "0.25", "--no-register")
     assert rc == 0
     assert "800 Gaussians" in out and "600 Gaussians" in out  # crop removed a quarter
     assert "rotation    12.5000 deg" in out and "T_gt (source -> target frame):" in out
@@ -174,3 +179,23 @@ def test_python_dash_m_subprocess():
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stdout == ""
     assert len(bad.stderr.splitlines()) == 1 and bad.stderr.startswith("splatreg: error: ")
+
+
+def test_align_and_merge_commands(capsys, tmp_path):
+    t, s, T_gt = S.make_pair("asymmetric", 1500, rotation_deg=40.0, seed=5)
+    from splatreg.io import save_ply
+
+    save_ply(t, tmp_path / "t.ply")
+    save_ply(s, tmp_path / "s.ply")
+    rc, out, err = run(capsys, "align", str(tmp_path / "t.ply"), str(tmp_path / "s.ply"),
+                       "-o", str(tmp_path / "a.ply"), "--json")
+    assert rc == 0 and "registering" in err  # progress on stderr, JSON on stdout
+    res = json.loads(out)
+    assert S.pose_error(np.asarray(res["T"]), T_gt)["rot_deg"] < 1.0
+    assert (tmp_path / "a.ply").exists()
+    rc, out, err = run(capsys, "merge", str(tmp_path / "t.ply"), str(tmp_path / "s.ply"),
+                       "-o", str(tmp_path / "f.ply"), "--transform", "se3", "--json")
+    assert rc == 0 and json.loads(out)["n_out"] < 3000
+    rc, _, err = run(capsys, "align", str(tmp_path / "t.ply"), str(tmp_path / "nope.ply"),
+                     "-o", str(tmp_path / "x.ply"))
+    assert rc == 2 and err.count("\n") == 1 and "nope.ply" in err

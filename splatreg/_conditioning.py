@@ -1,0 +1,142 @@
+"""Shell-side conditioning for the solve: re-centring, rescaling and shape buckets.
+
+The solver sees both clouds centred on their own centroids and divided by one length ``L`` (the
+target's RMS radius rounded to a power of two), so a splat at a 1e5 offset or in millimetre units solves like one at the
+origin in unit scale. A transform found in the normalised frames maps back exactly:
+``T = N_t^-1 T' N_s`` with ``N = [[I / L, -c / L], [0, 1]]`` (a similarity conjugation keeps SE(3)
+poses SE(3)).
+
+Point counts are padded up to a small ladder of bucket sizes with validity masks so two splats of
+19,812 and 20,377 Gaussians run one compiled program.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core.types import Frame, Gaussians
+
+__all__ = ["Normalizer", "make_normalizer", "bucket_size", "pad_gaussians", "rescale_residual"]
+
+
+class Normalizer(NamedTuple):
+    """``c_t``, ``c_s`` centroids (float64 numpy) and the common length ``L``."""
+
+    c_t: np.ndarray
+    c_s: np.ndarray
+    L: float
+
+    def N(self, c) -> np.ndarray:
+        M = np.eye(4)
+        M[:3, :3] /= self.L
+        M[:3, 3] = -np.asarray(c) / self.L
+        return M
+
+    def to_normalized(self, T) -> np.ndarray:
+        """Pose in caller frames -> pose between the normalised clouds."""
+        return self.N(self.c_t) @ np.asarray(T, np.float64) @ np.linalg.inv(self.N(self.c_s))
+
+    def from_normalized(self, Tn) -> np.ndarray:
+        return np.linalg.inv(self.N(self.c_t)) @ np.asarray(Tn, np.float64) @ self.N(self.c_s)
+
+
+def _points(x) -> np.ndarray | None:
+    if isinstance(x, Gaussians):
+        return np.asarray(x.means, np.float64)
+    if isinstance(x, Frame):
+        return None if x.point_cloud is None else np.asarray(x.point_cloud, np.float64)
+    return np.asarray(x, np.float64)
+
+
+def make_normalizer(target, source) -> Normalizer:
+    """Centroids of both clouds and the target's RMS radius (1 for degenerate / absent clouds)."""
+    pt, ps = _points(target), _points(source)
+    c_t = pt.mean(0) if pt is not None and len(pt) else np.zeros(3)
+    c_s = ps.mean(0) if ps is not None and len(ps) else c_t
+    L = float(np.sqrt(np.mean(np.sum((pt - c_t) ** 2, -1)))) if pt is not None and len(pt) else 1.0
+    if not np.isfinite(L) or L <= 0:
+        L = 1.0
+    # a power of two: exact in floating point, and similar clouds get the same L, so rescaled
+    # length parameters (static residual config) stay identical and reuse one compiled solve
+    return Normalizer(c_t, c_s, float(2.0 ** np.round(np.log2(L))))
+
+
+def normalize(x, c, L):
+    """Apply ``p -> (p - c) / L`` to a Gaussians (means, scales) / Frame point cloud / array.
+
+    Host-side (numpy, float64 arithmetic, cast back to the input dtype), so calls at different
+    sizes compile nothing before the bucket padding.
+    """
+    def move(a):
+        a = np.asarray(a)
+        return ((a.astype(np.float64) - np.asarray(c)) / L).astype(a.dtype)
+
+    if isinstance(x, Gaussians):
+        s = np.asarray(x.scales)
+        scales = (s - np.log(L)).astype(s.dtype) if x.log_scales else (s / L).astype(s.dtype)
+        return x.replace(means=move(x.means), scales=scales)
+    if isinstance(x, Frame):
+        return x if x.point_cloud is None else dataclasses.replace(x, point_cloud=move(x.point_cloud))
+    return move(x)
+
+
+def bucket_size(n: int) -> int:
+    """Smallest ladder size >= n: multiples of 2^(floor(log2 n) - 3), so padding stays <= 12.5%."""
+    if n <= 64:
+        return 64
+    step = 1 << (int(np.floor(np.log2(n))) - 3)
+    return int(-(-n // step) * step)
+
+
+def pad_gaussians(g: Gaussians, size: int):
+    """Pad ``g`` to ``size`` rows by repeating row 0; returns ``(padded, mask)`` as jax arrays.
+
+    Padding runs on the host so only the bucketed shape ever reaches a compiled function.
+    """
+    n = len(g)
+    mask = np.zeros(size, bool)
+    mask[:n] = True
+    idx = np.concatenate([np.arange(n), np.zeros(size - n, int)])
+
+    def pad(a):
+        return None if a is None else jnp.asarray(np.asarray(a)[idx])
+
+    padded = Gaussians(pad(g.means), pad(g.quats), pad(g.scales), pad(g.opacities),
+                       pad(g.colors), g.log_scales, None)
+    return padded, jnp.asarray(mask)
+
+
+_LENGTH_FIELDS = {"ICP": ("max_correspondence_distance",), "SDF": ("sigma",)}
+
+
+def rescale_residual(r, norm: Normalizer):
+    """A copy of residual ``r`` expressed in the normalised frames.
+
+    Length-valued fields (``ICP.max_correspondence_distance``, ``SDF.sigma`` and any field a
+    user residual lists in a ``length_fields`` class attribute) are divided by ``L``; a ``Prior``'s
+    reference pose is conjugated into the normalised frames and its translation sigmas divided
+    by ``L``.
+    """
+    from splatreg.residuals.prior import Prior
+
+    if isinstance(r, Prior):
+        sig = np.asarray(r.sigmas, np.float64).copy()
+        sig[:3] /= norm.L
+        return _with_fields(r, T0=norm.to_normalized(r.T0), sigmas=sig)
+    fields = _LENGTH_FIELDS.get(type(r).__name__, ()) + tuple(getattr(type(r), "length_fields", ()))
+    changes = {n: float(getattr(r, n)) / norm.L for n in fields if getattr(r, n, None) is not None}
+    return _with_fields(r, **changes) if changes else r
+
+
+def _with_fields(obj, **changes):
+    """Shallow copy of a frozen (equinox / dataclass) object with some fields replaced,
+    static ones included, without re-running its ``__init__`` validation."""
+    new = copy.copy(obj)
+    for k, v in changes.items():
+        object.__setattr__(new, k, v)
+    return new

@@ -1,0 +1,347 @@
+"""The documented shell: :func:`register`, :func:`merge`, :class:`Tracker`, :func:`track`.
+
+One call = validation, quality resolution, the init path, conditioning (re-centre, rescale,
+bucket-pad with masks) and one compiled solve; the result is mapped back to the caller's frames
+and packaged as a :class:`~splatreg.core.types.RegisterResult`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg import _conditioning as cond
+from splatreg.core.types import Frame, Gaussians, RegisterResult, concat_gaussians, validate_gaussians
+from splatreg.core.types import validate_transform
+from splatreg.quality import QualityConfig, resolve_quality
+
+__all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_residuals"]
+
+log = logging.getLogger("splatreg")
+
+_INITS = ("fast", "global", "features", "robust", "learned")
+# The default SDF term reads each query's nearest anchors within 3 kernel radii (through the
+# spatial index): the exact truncated proxy, O(N k) per iteration instead of O(N M). Beyond
+# 3 sigma a kernel weight is < 1.2% of its peak.
+_DEFAULT_TRUNC_SIGMAS = 3.0
+_DEFAULT_SDF_K = 16  # nearest anchors per query, then cut at 3 sigma (the documented semantics)
+
+
+def apply_transform(g, T, scale=1.0):
+    """Bake ``T`` into a splat (re-exported from :func:`splatreg.transform.apply_transform`)."""
+    from splatreg.transform import apply_transform as _apply
+
+    return _apply(g, T, scale=scale)
+
+
+def default_residuals(target: Gaussians, q: QualityConfig):
+    """The ICP-dominant default set ``[ICP(weight=1), SDF(sigma=auto, weight=0.3)]``.
+
+    ``sigma`` is in the caller's units (~2x the target's median Gaussian scale), ``n_points``
+    comes from the quality policy, and the SDF is truncated at ``3 sigma`` (see
+    ``_DEFAULT_TRUNC_SIGMAS``) so the default solve stays O(N k).
+    """
+    from splatreg.residuals import ICP, SDF
+
+    # sigma=None: derived inside the prepared state (a traced value, so targets with different
+    # scales share one compiled solve)
+    sdf = SDF(sigma=None, weight=0.3, n_points=q.n_points, trunc_sigmas=_DEFAULT_TRUNC_SIGMAS,
+              knn=_DEFAULT_SDF_K)
+    return [ICP(point_to_plane=False, weight=1.0, n_points=q.n_points), sdf]
+
+
+def _check_choice(value, name, choices):
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def _validate_pair(target, source, residuals):
+    if residuals is None or isinstance(target, Gaussians):
+        validate_gaussians(target, "target", require_nonempty=residuals is None)
+    if isinstance(source, Gaussians):
+        validate_gaussians(source, "source", require_nonempty=True)
+    elif not isinstance(source, Frame):
+        raise ValueError(f"source: expected a Gaussians or a Frame, got {type(source).__name__}")
+
+
+def _initial_pose(init, target, source, transform, norm, q):
+    """Resolve ``init`` to a pose in the normalised frames, plus an info dict."""
+    if init is None:
+        return norm.to_normalized(np.eye(4)), {"init": "identity"}
+    if isinstance(init, str):
+        _check_choice(init, "init", _INITS)
+        return _string_init(init, target, source, transform, norm)
+    T0 = np.asarray(validate_transform(np.asarray(init, np.float64), "init"), np.float64)
+    return norm.to_normalized(T0), {"init": "matrix"}
+
+
+def _string_init(init, target, source, transform, norm):
+    tn = cond.normalize(target, norm.c_t, norm.L)
+    sn = cond.normalize(source, norm.c_s, norm.L)
+    if init == "global":
+        from splatreg.align import global_align
+
+        t0 = time.perf_counter()
+        T, info = global_align(tn, sn, transform=transform)
+        return np.asarray(T, np.float64), {"init": "global", "init_info": info,
+                                             "init_s": time.perf_counter() - t0}
+    return _feature_init(init, tn, sn, transform)
+
+
+def _feature_init(init, tn, sn, transform):
+    try:
+        from splatreg import align_features as af
+    except ImportError as e:  # the feature module is an optional part of the package
+        raise NotImplementedError(
+            f"init={init!r} needs splatreg.align_features, which is not available ({e}); "
+            "use init='global' or a 4x4 matrix"
+        ) from e
+    t0 = time.perf_counter()
+    if init == "fast":
+        T, info = af.fast_init(tn, sn, transform=transform)
+    elif init == "features":
+        T, info = af.feature_align(tn, sn, transform=transform, mode="features")
+    elif init == "robust":
+        T, info = af.robust_feature_align(tn, sn, transform=transform)
+    else:
+        T, info = af.learned_feature_align(tn, sn, transform=transform)
+    return np.asarray(T, np.float64), {"init": init, "init_info": info,
+                                       "init_s": time.perf_counter() - t0}
+
+
+def _prepare_pair(target, source, norm):
+    """Normalised, bucket-padded target / source and their masks."""
+    tn = cond.normalize(target, norm.c_t, norm.L)
+    sn = cond.normalize(source, norm.c_s, norm.L)
+    tmask = smask = None
+    if isinstance(tn, Gaussians):
+        tn, tmask = cond.pad_gaussians(tn, cond.bucket_size(len(tn)))
+    if isinstance(sn, Gaussians):
+        sn, smask = cond.pad_gaussians(sn, cond.bucket_size(len(sn)))
+    return tn, sn, tmask, smask
+
+
+def _solve(residuals, target, source, Tn0, norm, *, transform, backend, max_iters, q):
+    from splatreg.solvers import solve
+
+    tn, sn, tmask, smask = _prepare_pair(target, source, norm)
+    scaled = [cond.rescale_residual(r, norm) for r in residuals]
+    dt = jnp.asarray(tn.means if isinstance(tn, Gaussians) else np.zeros(1, np.float32)).dtype
+    Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform, backend=backend,
+                     max_iters=max_iters, quality=q, target_mask=tmask, source_mask=smask)
+    return np.asarray(Tn, np.float64), info
+
+
+def _package(T, info, norm, transform, q, extra):
+    s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
+    T = _exact_similarity(T, s)
+    info = dict(info)
+    for key in ("rmse",):
+        if info.get(key) is not None:
+            info[key] = float(info[key]) * norm.L
+    info.update(extra)
+    info["quality"] = q.label
+    info["transform"] = transform
+    info["scale"] = s
+    return RegisterResult(T=T, scale=s, converged=bool(info.get("converged", False)), info=info)
+
+
+def _exact_similarity(T, s: float):
+    """Re-project the linear part onto ``s * SO(3)`` (removes float32 solve round-off, so the
+    result is an exact rotation / similarity in float64)."""
+    T = np.array(T, np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3] / s)
+    T[:3, :3] = s * (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt)
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
+def register(target, source, *, residuals=None, init=None, transform="se3", backend="builtin",
+             max_iters=None, quality="full", refine=None, refine_kwargs=None):
+    """Register ``source`` onto ``target``; returns a :class:`RegisterResult`.
+
+    Parameters follow the API reference. ``T`` maps source points into the target frame
+    (``[[s R, t], [0, 1]]`` for ``transform="sim3"``, with ``scale = s``; SE(3) otherwise).
+    ``init``: ``None`` (identity), a 4x4, or ``"global"`` / ``"fast"`` / ``"features"`` /
+    ``"robust"`` / ``"learned"``. With ``"features"`` / ``"robust"`` / ``"learned"`` and the
+    default residuals the feature registration is returned directly (the default set assumes full
+    overlap). ``refine="photometric"`` runs the opt-in photometric stage afterwards.
+
+    The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
+    and unusual units are handled and similar sizes reuse one compiled program.
+
+    Raises:
+        ValueError: bad inputs, ``transform``, ``init``, ``quality``, ``backend`` or ``max_iters``.
+        NotImplementedError: ``backend="gtsam"``.
+    """
+    t0 = time.perf_counter()
+    _check_choice(transform, "transform", ("se3", "sim3"))
+    if refine is not None:
+        _check_choice(refine, "refine", ("photometric",))
+    _validate_pair(target, source, residuals)
+    q = quality if isinstance(quality, QualityConfig) else resolve_quality(
+        quality, target_anchors=_count(target), source_anchors=_count(source))
+    norm = cond.make_normalizer(target, source)
+    Tn0, extra = _initial_pose(init, target, source, transform, norm, q)
+    direct = isinstance(init, str) and init in ("features", "robust", "learned") and residuals is None
+    if direct:
+        res = _package(norm.from_normalized(Tn0), _direct_info(extra), norm, transform, q, extra)
+    else:
+        res_list = residuals if residuals is not None else default_residuals(target, q)
+        Tn, info = _solve(res_list, target, source, Tn0, norm, transform=transform,
+                          backend=backend, max_iters=max_iters, q=q)
+        res = _package(norm.from_normalized(Tn), info, norm, transform, q, extra)
+    if refine is not None:
+        res = _refine(res, target, source, transform, q, refine_kwargs)
+    res.info["timings"] = dict(res.info.get("timings", {}), register_s=time.perf_counter() - t0)
+    return res
+
+
+def _direct_info(extra):
+    fi = extra.get("init_info", {}) or {}
+    return {k: fi[k] for k in ("ambiguous", "confidence", "feature", "converged", "rmse", "overlap")
+            if k in fi}
+
+
+def _refine(res, target, source, transform, q, refine_kwargs):
+    from splatreg.residuals.photometric import refine_photometric
+
+    kw = dict(refine_kwargs or {})
+    kw.setdefault("max_iters", q.refine_iters)
+    T, rinfo = refine_photometric(target, source, res.T, transform=transform, **kw)
+    T = np.asarray(T, np.float64)
+    info = dict(res.info, refine=rinfo)
+    s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
+    return RegisterResult(T=_exact_similarity(T, s), scale=s, converged=res.converged, info=info)
+
+
+def _count(x):
+    if isinstance(x, Gaussians):
+        return len(x)
+    if isinstance(x, Frame) and x.point_cloud is not None:
+        return int(np.shape(x.point_cloud)[0])
+    return None
+
+
+def merge(gaussians_list, ref=0, *, residuals=None, transform="sim3", init="global", dedupe=True,
+          dedupe_method="voxel", voxel=None, knn_radius=None, max_iters=None, quality="full",
+          refine=None, refine_kwargs=None, progress=None):
+    """Register every splat onto ``gaussians_list[ref]``, bake, concatenate and dedupe.
+
+    See the API reference. ``progress`` is an optional callable ``progress(i, n, result)``
+    invoked after each pairwise registration (the CLI uses it for its progress display).
+    Raises ``ValueError`` on an empty list, an out-of-range ``ref`` or bad ``dedupe_method``.
+    """
+    from splatreg import fuse
+    from splatreg.transform import apply_transform as _apply
+
+    gs = list(gaussians_list)
+    if not gs:
+        raise ValueError("gaussians_list: empty; merge needs at least one splat")
+    if not isinstance(ref, (int, np.integer)) or not -len(gs) <= ref < len(gs):
+        raise ValueError(f"ref: index {ref!r} out of range for {len(gs)} splats")
+    _check_choice(dedupe_method, "dedupe_method", ("voxel", "knn"))
+    ref = int(ref) % len(gs)
+    for i, g in enumerate(gs):
+        validate_gaussians(g, f"gaussians_list[{i}]")
+    out = []
+    for i, g in enumerate(gs):
+        if i == ref:
+            out.append(gs[ref])
+            continue
+        r = register(gs[ref], g, residuals=residuals, init=init, transform=transform,
+                     max_iters=max_iters, quality=quality, refine=refine,
+                     refine_kwargs=refine_kwargs)
+        out.append(_apply(g, r.T))
+        if progress is not None:
+            progress(i, len(gs), r)
+    fused = concat_gaussians([_match_log_scales(o, gs[ref].log_scales) for o in out])
+    if not dedupe or len(gs) == 1:
+        return fused
+    if dedupe_method == "voxel":
+        v = voxel if voxel is not None else fuse.auto_voxel_size(gs[ref])
+        return fuse.voxel_dedupe(fused, v)
+    rad = knn_radius if knn_radius is not None else fuse.auto_knn_radius(gs[ref])
+    return fuse.knn_dedupe(fused, rad, use_index=True)
+
+
+def _match_log_scales(g: Gaussians, log_scales: bool) -> Gaussians:
+    if g.log_scales == log_scales:
+        return g
+    s = jnp.asarray(g.scales)
+    return g.replace(scales=jnp.log(s) if log_scales else jnp.exp(s), log_scales=log_scales)
+
+
+class Tracker:
+    """Stateful pose tracker: fixed target + residuals, warm-started across frames.
+
+    Each :meth:`track` seeds the LM with the previous pose. JAX note: the tracker holds Python
+    state (the last pose); the per-frame solve itself is the same pure compiled function
+    :func:`register` uses, so frames of similar size reuse one compiled program.
+    """
+
+    def __init__(self, target, residuals, *, transform="se3", max_iters=None, init=None,
+                 quality="full"):
+        _check_choice(transform, "transform", ("se3", "sim3"))
+        if residuals is None or len(list(residuals)) == 0:
+            raise ValueError("residuals: Tracker needs a non-empty residual list")
+        if isinstance(target, Gaussians):
+            validate_gaussians(target, "target")
+        self.target = target
+        self.residuals = list(residuals)
+        self.transform = transform
+        self.max_iters = max_iters
+        self.quality = quality if isinstance(quality, QualityConfig) else resolve_quality(
+            quality, target_anchors=_count(target))
+        self._init = None if init is None else np.asarray(validate_transform(np.asarray(init, np.float64), "init"))
+        self._pose = None
+
+    @property
+    def pose(self):
+        """The most recent estimated 4x4 pose (``None`` before the first :meth:`track`)."""
+        return self._pose
+
+    def reset(self, init=None):
+        """Drop the warm start so the next :meth:`track` starts from ``init`` (or identity)."""
+        self._init = None if init is None else np.asarray(validate_transform(np.asarray(init, np.float64), "init"))
+        self._pose = None
+
+    def track(self, source_or_frame):
+        """Estimate the pose of a new source (Gaussians or Frame), warm-started."""
+        start = self._pose if self._pose is not None else self._init
+        res = register(self.target, source_or_frame, residuals=self.residuals, init=start,
+                       transform=self.transform, max_iters=self.max_iters, quality=self.quality)
+        self._pose = np.asarray(res.T)
+        return res
+
+
+def track(target, source, init, *, residuals=None, transform="se3", max_iters=4,
+          trunc_sigmas=3.0, quality="full"):
+    """The warm-start fast path: a few LM iterations from ``init``, no global search.
+
+    With ``residuals=None`` it uses ICP plus a *truncated* SDF (``trunc_sigmas`` kernel radii,
+    closed-form gradient over each query's nearest anchors), so a tracked frame costs ``N k``
+    rather than ``N M``. ``init`` is the previous pose (4x4, required).
+    """
+    from splatreg.residuals import ICP, SDF
+
+    if init is None:
+        raise ValueError("init: track() needs the previous pose as a (4, 4) matrix")
+    if residuals is None:
+        validate_gaussians(target, "target")
+        residuals = [ICP(weight=1.0), SDF(sigma=None, weight=0.3, trunc_sigmas=trunc_sigmas,
+                                          knn=_DEFAULT_SDF_K)]
+    return register(target, source, residuals=residuals, init=init, transform=transform,
+                    max_iters=max_iters, quality=quality)
+
+
+def _torch_methods():
+    from splatreg.torch_compat import torch_compat_methods
+
+    torch_compat_methods(Tracker, ["__init__", "track", "reset"])
+
+
+_torch_methods()

@@ -1,0 +1,234 @@
+"""register / merge / Tracker / track: known-transform recovery, real scans, errors, buckets."""
+import jax
+import numpy as np
+import pytest
+from plyfile import PlyData
+from scipy.spatial.transform import Rotation
+
+import splatreg
+from splatreg import synthetic as syn
+from splatreg.api import Tracker, merge, register, track
+from splatreg.core.types import Gaussians
+from splatreg.residuals import ICP, SDF, Prior
+
+from conftest import BUNNY, require_data
+
+N = 4000
+
+
+def _diag(g):
+    m = np.asarray(g.means)
+    return float(np.linalg.norm(m.max(0) - m.min(0)))
+
+
+def _check(res, T_gt, target, rot=1.0, trans=0.005, scale=0.01):
+    e = syn.pose_error(np.asarray(res.T), T_gt)
+    assert e["rot_deg"] < rot, e
+    assert e["trans"] < trans * _diag(target), e
+    assert e["scale_err"] < scale, e
+    return e
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("rot", [5.0, 30.0, 90.0])
+@pytest.mark.parametrize("scale", [0.8, 1.0, 1.3])
+def test_known_transform_grid_global_init(seed, rot, scale):
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=rot, scale=scale,
+                                         transform="sim3", noise=0.002, seed=seed)
+    res = register(target, source, init="global", transform="sim3")
+    _check(res, T_gt, target)
+    assert abs(res.scale - scale) / scale < 0.01
+    np.testing.assert_allclose(np.asarray(res.T)[3], [0, 0, 0, 1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("rot", [5.0, 30.0, 90.0])
+@pytest.mark.parametrize("scale", [0.8, 1.0, 1.3])
+def test_known_transform_grid_20k(seed, rot, scale):
+    target, source, T_gt = syn.make_pair("asymmetric", 20000, rotation_deg=rot, scale=scale,
+                                         transform="sim3", noise=0.002, seed=seed)
+    _check(register(target, source, init="global", transform="sim3"), T_gt, target)
+
+
+def test_se3_result_is_rigid_and_info_complete():
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=10.0, seed=4)
+    res = register(target, source)
+    _check(res, T_gt, target)
+    R = np.asarray(res.T)[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert res.scale == 1.0 and res.converged
+    for key in ("cost", "cost_history", "n_iters", "rmse", "overlap", "timings", "residuals",
+                "stop_reason", "quality", "covariance", "information"):
+        assert key in res.info, key
+    assert res.info["quality"] == "full" and len(res.info["residuals"]) == 2
+    assert res.info["rmse"] < 0.01 * _diag(target)
+
+
+def test_large_offsets_and_units():
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=10.0, seed=5)
+    off = np.array([1e5, -2e5, 3e5])
+    S = np.diag([1000.0, 1000.0, 1000.0, 1.0])
+    S[:3, 3] = off
+
+    def move(g):
+        return splatreg.apply_transform(g, S)
+
+    t64 = lambda g: g.replace(means=np.asarray(g.means, np.float64),  # noqa: E731
+                              scales=np.asarray(g.scales, np.float64))
+    res = register(move(t64(target)), move(t64(source)))
+    T_big = S @ T_gt @ np.linalg.inv(S)
+    e = syn.pose_error(np.asarray(res.T), T_big)
+    # translation error measured on the cloud itself (not at the far-away origin)
+    p = np.asarray(move(t64(source)).means)
+    dev = np.abs(p @ (np.asarray(res.T) - T_big)[:3, :3].T + (np.asarray(res.T) - T_big)[:3, 3])
+    assert e["rot_deg"] < 1.0 and dev.max() < 0.005 * 1000 * _diag(target), (e, dev.max())
+
+
+def test_explicit_residuals_and_init_matrix():
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=20.0, seed=6)
+    res = register(target, source, residuals=[ICP(point_to_plane=True)], init=np.eye(4))
+    _check(res, T_gt, target)
+    assert [r["type"] for r in res.info["residuals"]] == ["ICP"]
+    pri = register(target, source, residuals=[ICP(), Prior(T0=T_gt, sigmas=1e-3)], max_iters=5)
+    _check(pri, T_gt, target, rot=0.5)
+    assert pri.info["n_iters"] <= 5
+
+
+@pytest.mark.parametrize("pair", [("bun000.ply", "bun045.ply"), ("bun000.ply", "bun315.ply")])
+def test_real_bunny_scans_from_15deg_1cm(pair):
+    require_data(BUNNY / pair[0])
+    poses = _bunny_poses()
+    tgt, src = (_bunny_gaussians(p) for p in pair)
+    T_gt = np.linalg.inv(poses[pair[0]]) @ poses[pair[1]]
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(15.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    delta[:3, 3] = [0.01, 0.0, 0.0]
+    res = register(tgt, src, init=delta @ T_gt, residuals=[ICP(point_to_plane=True, max_correspondence_distance=0.01)])
+    e = syn.pose_error(np.asarray(res.T), T_gt)
+    assert e["rot_deg"] < 1.0 and e["trans"] < 0.002, e
+
+
+def _bunny_poses():
+    poses = {}
+    for line in (BUNNY / "bun.conf").read_text().splitlines():
+        parts = line.split()
+        if parts[:1] != ["bmesh"]:
+            continue
+        t = np.array(parts[2:5], float)
+        q = np.array(parts[5:9], float)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(q).as_matrix().T
+        T[:3, 3] = t
+        poses[parts[1]] = T
+    return poses
+
+
+_BUNNY_CACHE = {}
+
+
+def _bunny_gaussians(name, stride=4):
+    if name not in _BUNNY_CACHE:
+        v = PlyData.read(str(BUNNY / name))["vertex"]
+        p = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float32)[::stride]
+        n = len(p)
+        _BUNNY_CACHE[name] = Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                                       np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
+    return _BUNNY_CACHE[name]
+
+
+def test_similar_sizes_share_one_compiled_solve():
+    compiles = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    a_t, a_s, _ = syn.make_pair("asymmetric", 3900, rotation_deg=10.0, seed=7)
+    b_t, b_s, _ = syn.make_pair("asymmetric", 4050, rotation_deg=10.0, seed=8)
+    register(a_t, a_s)  # warm: compiles once for this bucket
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        register(b_t, b_s)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == [], f"{len(compiles)} recompilations for a similar size"
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(transform="affine"), "transform"),
+        (dict(init="sideways"), "init"),
+        (dict(init=np.eye(3)), "init"),
+        (dict(quality="ultra"), "quality"),
+        (dict(backend="pypose"), "builtin"),
+        (dict(max_iters=-1), "max_iters"),
+        (dict(refine="magic"), "refine"),
+    ],
+)
+def test_bad_arguments_raise_value_error(kwargs, match):
+    target, source, _ = syn.make_pair("asymmetric", 500, seed=9)
+    with pytest.raises((ValueError, ImportError), match=match):
+        register(target, source, **kwargs)
+
+
+def test_gtsam_not_implemented_and_bad_inputs():
+    target, source, _ = syn.make_pair("asymmetric", 500, seed=9)
+    with pytest.raises(NotImplementedError, match="gtsam"):
+        register(target, source, backend="gtsam")
+    with pytest.raises(ValueError, match="target"):
+        register(target.subset(np.zeros(0, int)), source)
+    with pytest.raises(ValueError, match="source.means"):
+        register(target, source.replace(means=np.full((len(source), 3), np.nan, np.float32)))
+
+
+@pytest.mark.parametrize("backend", ["optimistix", "jaxopt"])
+def test_backends_match_builtin(backend):
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=10.0, seed=10)
+    res = [ICP(point_to_plane=True)]
+    a = register(target, source, residuals=res)
+    b = register(target, source, residuals=res, backend=backend)
+    assert syn.pose_error(np.asarray(a.T), np.asarray(b.T))["rot_deg"] < 0.05
+
+
+def test_merge_registers_fuses_and_dedupes():
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=60.0, seed=11,
+                                         resample=False, noise=0.0)
+    fused = merge([target, source], transform="se3")
+    raw = merge([target, source], transform="se3", dedupe=False)
+    assert len(raw) == len(target) + len(source)
+    # the doubled seam collapses: one survivor per occupied voxel of the (aligned) overlap
+    assert 0.3 * len(raw) < len(fused) < 0.6 * len(raw)
+    knn = merge([target, source], transform="se3", dedupe_method="knn")
+    assert len(knn) < len(raw)
+    with pytest.raises(ValueError, match="empty"):
+        merge([])
+    with pytest.raises(ValueError, match="ref"):
+        merge([target, source], ref=5)
+
+
+def test_tracker_warm_starts_and_resets():
+    target = syn.asymmetric_object(N, seed=12)
+    tr = Tracker(target, [ICP(point_to_plane=True)], max_iters=20)
+    assert tr.pose is None
+    T = np.eye(4)
+    for k in range(3):
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.deg2rad(3.0)]).as_matrix()
+        step[:3, 3] = [0.01, 0.0, 0.0]
+        T = step @ T
+        src = syn.transform_gaussians(syn.asymmetric_object(N, seed=20 + k), np.linalg.inv(T))
+        res = tr.track(src)
+        assert syn.pose_error(np.asarray(res.T), T)["rot_deg"] < 0.5
+    np.testing.assert_allclose(tr.pose, res.T)
+    tr.reset()
+    assert tr.pose is None
+
+
+def test_track_fast_path():
+    target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=4.0, seed=13)
+    res = track(target, source, np.eye(4), max_iters=10)
+    _check(res, T_gt, target)
+    with pytest.raises(ValueError, match="init"):
+        track(target, source, None)
