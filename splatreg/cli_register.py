@@ -42,9 +42,14 @@ class _Stage:
         return self
 
     def __exit__(self, exc_type, *_):
-        if not self.p.quiet:
-            tail = "failed" if exc_type else f"done ({time.perf_counter() - self.t0:.2f} s)"
-            print(f" {tail}", file=self.p.stream, flush=True)
+        if self.p.quiet:
+            return
+        if exc_type is None:
+            print(f" done ({time.perf_counter() - self.t0:.2f} s)", file=self.p.stream, flush=True)
+        elif getattr(self.p.stream, "isatty", lambda: False)():
+            print("\r\033[K", end="", file=self.p.stream, flush=True)  # the error line replaces it
+        else:
+            print(" ", end="", file=self.p.stream, flush=True)  # error continues this line
 
 
 def _init_arg(text: str):
