@@ -1,0 +1,427 @@
+"""The :class:`Residual` base, robust kernels, and helpers shared by the builtin residuals.
+
+A residual is a frozen configuration object (an :class:`equinox.Module`, so every subclass is a
+dataclass *and* a pytree: array fields are traced, everything else is static configuration under
+``equinox.filter_jit``). It exposes two layers:
+
+* the documented user-facing API: ``residual(T, target, source) -> (..., dim)``, an optional
+  analytic ``jacobian(T, target, source) -> (..., dim, dof)`` (``None`` means "autodiff it"),
+  ``dim()`` and ``requires()``;
+* the compiled-solve protocol the solvers call: ``prepare(target, source, *, quality,
+  transform, target_mask, source_mask) -> state`` runs **once per solve** (target index, normals,
+  the source sample), then the pure ``rows(T, state)`` and ``linearize(T, state, transform)`` run
+  inside the solver's loop. The defaults route through ``residual`` / ``jacobian`` (with
+  ``jax.jacfwd`` over the right-perturbation tangent when ``jacobian`` returns ``None``), so a user
+  subclass only has to implement ``residual`` and ``dim``.
+
+Jacobians are taken with respect to the right perturbation ``T @ Exp(delta)``, tangent order
+``[v, omega]`` (se(3), dof 6) or ``[v, omega, sigma]`` (sim(3), dof 7). A 7-column Jacobian is
+accepted for SE(3) solves (the ``sigma`` column is dropped).
+
+Residuals return **raw** residuals: the solver applies ``weight`` and the robust IRLS weight
+exactly once.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core import lie
+from splatreg.core.types import Frame, Gaussians, validate_points
+
+__all__ = [
+    "Residual", "RobustKernel", "Huber", "Cauchy", "resolve_robust", "Rows", "Inputs",
+    "dof_of", "points_of", "mask_of", "sample_rows", "point_jacobian", "plane_jacobian", "map_rows",
+    "anchor_normals", "PreparedResidual", "opt_int", "opt_float",
+]
+
+_TRANSFORMS = {"se3": 6, "sim3": 7}
+
+
+def dof_of(transform: str) -> int:
+    """Tangent dimension of ``"se3"`` (6) or ``"sim3"`` (7); ``ValueError`` otherwise."""
+    if transform not in _TRANSFORMS:
+        raise ValueError(f"transform: expected 'se3' or 'sim3', got {transform!r}")
+    return _TRANSFORMS[transform]
+
+
+class Rows(NamedTuple):
+    """Raw residual rows of one residual at one pose.
+
+    ``r (n, dim)`` residuals, ``mask (n,)`` which rows count (padded or rejected rows never
+    contribute), ``stats`` a dict of scalar diagnostics (e.g. ``rmse`` / ``overlap``), and a
+    constant floor: ``n_floor`` rejected rows that each add ``rho(floor_value)`` to the cost (the
+    truncated least-squares penalty of a maximum correspondence distance; no gradient).
+    """
+
+    r: Any
+    mask: Any
+    stats: dict
+    n_floor: Any = 0
+    floor_value: Any = 0.0
+
+
+class Inputs(NamedTuple):
+    """The default prepared state: the raw ``(target, source)`` handed to ``residual``."""
+
+    target: Any
+    source: Any
+
+
+# --------------------------------------------------------------------------- robust kernels
+
+
+class RobustKernel(eqx.Module):
+    """A robust loss on row norms ``e = ||r_i||`` applied by IRLS.
+
+    ``scale=None`` makes the scale adaptive: ``tuning * 1.4826 * median(e)`` over the valid rows
+    at the current linearisation point (a MAD-style noise estimate). A number fixes it, in the
+    residual's units.
+    """
+
+    scale: float | None = None
+
+    tuning = 1.0
+
+    def __check_init__(self):
+        if self.scale is not None and not _is_traced(self.scale):
+            s = float(np.asarray(self.scale))
+            if not (np.isfinite(s) and s > 0):
+                raise ValueError(f"{type(self).__name__}.scale: expected > 0, got {self.scale!r}")
+
+    @abc.abstractmethod
+    def rho(self, e, s):
+        """Loss of row norm ``e`` at scale ``s`` (``~ e^2 / 2`` for small ``e``)."""
+
+    @abc.abstractmethod
+    def irls_weight(self, e, s):
+        """IRLS weight ``rho'(e) / e``."""
+
+
+class Huber(RobustKernel):
+    """Huber: quadratic up to ``s``, linear beyond (``tuning = 1.345`` for adaptive scale)."""
+
+    tuning = 1.345
+
+    def rho(self, e, s):
+        return jnp.where(e <= s, 0.5 * e * e, s * (e - 0.5 * s))
+
+    def irls_weight(self, e, s):
+        return jnp.where(e <= s, jnp.ones_like(e), s / jnp.maximum(e, jnp.finfo(e.dtype).tiny))
+
+
+class Cauchy(RobustKernel):
+    """Cauchy / Lorentzian: ``s^2/2 log(1 + (e/s)^2)`` (``tuning = 2.3849`` for adaptive scale)."""
+
+    tuning = 2.3849
+
+    def rho(self, e, s):
+        return 0.5 * s * s * jnp.log1p((e / s) ** 2)
+
+    def irls_weight(self, e, s):
+        return 1.0 / (1.0 + (e / s) ** 2)
+
+
+_ROBUST = {"huber": Huber, "cauchy": Cauchy}
+
+
+def resolve_robust(spec) -> RobustKernel | None:
+    """``None`` / ``"none"`` -> no kernel; ``"huber"`` / ``"cauchy"`` -> adaptive-scale kernel;
+    ``("huber", scale)`` -> fixed scale; a :class:`RobustKernel` -> itself."""
+    if spec is None or isinstance(spec, RobustKernel):
+        return spec
+    if isinstance(spec, str):
+        key = spec.strip().lower()
+        if key == "none":
+            return None
+        if key in _ROBUST:
+            return _ROBUST[key]()
+    if isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[0], str):
+        if spec[0].strip().lower() in _ROBUST:
+            return _ROBUST[spec[0].strip().lower()](spec[1])
+    raise ValueError(
+        f"robust: expected None, 'huber', 'cauchy', (name, scale) or a RobustKernel, got {spec!r}"
+    )
+
+
+# --------------------------------------------------------------------------- Residual
+
+
+class Residual(eqx.Module):
+    """Base of every residual term: ``Residual(weight=1.0, robust=None)``.
+
+    Subclass it with class-level annotated fields (no ``@dataclass`` decorator needed: the class
+    is an :class:`equinox.Module`, i.e. a frozen dataclass and a pytree; give the fields defaults,
+    since they follow the base's, or write an ``__init__``) and implement :meth:`residual` and
+    :meth:`dim`; optionally :meth:`jacobian` and :meth:`requires`. Array fields are traced by the
+    solver's ``equinox.filter_jit``; other fields are static configuration (a new value compiles a
+    new program). The builtins override :meth:`prepare` / :meth:`rows` / :meth:`linearize` for a
+    lean compiled loop.
+
+    Args:
+        weight: non-negative multiplier of this term's cost (applied once, by the solver).
+        robust: ``None``, ``"huber"``, ``"cauchy"``, ``(name, scale)`` or a
+            :class:`RobustKernel` (see :func:`resolve_robust`).
+    """
+
+    weight: float = 1.0
+    robust: Any = eqx.field(default=None, static=True)
+
+    def __check_init__(self):
+        if not _is_traced(self.weight):
+            w = np.asarray(self.weight)
+            if w.shape != () or not np.isfinite(w) or w < 0:
+                raise ValueError(
+                    f"{type(self).__name__}.weight: expected a finite scalar >= 0, "
+                    f"got {self.weight!r}"
+                )
+        resolve_robust(self.robust)
+
+    # ----- documented user-facing API
+
+    @abc.abstractmethod
+    def residual(self, T, target, source):
+        """Return ``r`` with shape ``(..., dim)`` at the 4x4 pose ``T``."""
+
+    def jacobian(self, T, target, source):
+        """Optional analytic Jacobian ``(..., dim, dof)`` w.r.t. the right-perturbation tangent.
+
+        Return ``None`` (the default) to let the solver differentiate :meth:`residual` with
+        ``jax.jacfwd`` over the 6 / 7-dim tangent.
+        """
+        return None
+
+    @abc.abstractmethod
+    def dim(self) -> int:
+        """Residual output dimension (last axis of :meth:`residual`)."""
+
+    def requires(self) -> frozenset:
+        """Inputs this residual needs: ``"target_points"``, ``"source_points"``,
+        ``"target_gaussians"``, ``"source_gaussians"``, or a :class:`Frame` field name of the
+        source (``"depth"``, ``"K"``, ``"rgb"``, ``"mask"``, ``"point_cloud"``)."""
+        return frozenset()
+
+    # ----- compiled-solve protocol
+
+    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+        """Once-per-solve preparation; the default state is ``Inputs(target, source)``.
+
+        Runs outside the iteration loop. The returned pytree is what :meth:`rows` and
+        :meth:`linearize` receive each iteration.
+        """
+        return Inputs(target, source)
+
+    def rows(self, T, state) -> Rows:
+        """Raw rows at pose ``T`` (pure, differentiable in ``T``). Default: :meth:`residual`."""
+        r = jnp.reshape(self.residual(T, state.target, state.source), (-1, self.dim()))
+        return Rows(r, jnp.ones(r.shape[:1], bool), {})
+
+    def linearize(self, T, state, transform: str):
+        """``(rows, J (n, dim, dof))`` at pose ``T``.
+
+        Default: :meth:`jacobian` when the state is the default :class:`Inputs` and it returns an
+        array, else ``jax.jacfwd`` of :meth:`rows` over the tangent at ``delta = 0``.
+        """
+        dof = dof_of(transform)
+        J = None
+        if isinstance(state, Inputs):
+            J = self.jacobian(T, state.target, state.source)
+        if J is None:
+            return _autodiff_linearize(self, T, state, dof)
+        rows = self.rows(T, state)
+        return rows, _fit_jacobian(J, rows.r.shape[0], self.dim(), dof, type(self).__name__)
+
+
+def _autodiff_linearize(res: Residual, T, state, dof: int):
+    def f(delta):
+        rows = res.rows(lie.retract(T, delta), state)
+        return rows.r, rows
+
+    J, rows = jax.jacfwd(f, has_aux=True)(jnp.zeros((dof,), T.dtype))
+    return rows, J
+
+
+def _fit_jacobian(J, n: int, dim: int, dof: int, name: str):
+    J = jnp.asarray(J)
+    if J.shape[-1] == 7 and dof == 6:
+        J = J[..., :6]
+    if J.shape[-1] != dof or J.size != n * dim * dof:
+        raise ValueError(
+            f"{name}.jacobian: expected shape (..., {dim}, {dof}) matching {n} residual rows, "
+            f"got {tuple(J.shape)}"
+        )
+    return jnp.reshape(J, (n, dim, dof))
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def opt_int(v, owner: str, name: str, lo: int):
+    """``None`` or an int ``>= lo`` (``ValueError`` naming ``owner.name`` otherwise)."""
+    if v is None:
+        return None
+    if isinstance(v, bool) or not hasattr(v, "__index__") or int(v) < lo:
+        raise ValueError(f"{owner}.{name}: expected an int >= {lo} or None, got {v!r}")
+    return int(v)
+
+
+def opt_float(v, owner: str, name: str, ok=lambda f: f > 0, desc: str = "> 0"):
+    """``None`` or a finite float passing ``ok`` (``ValueError`` naming ``owner.name``)."""
+    if v is None:
+        return None
+    try:
+        f = float(v)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{owner}.{name}: expected a number {desc} or None, got {v!r}") from e
+    if not (np.isfinite(f) and ok(f)):
+        raise ValueError(f"{owner}.{name}: expected a finite number {desc}, got {v!r}")
+    return f
+
+
+# --------------------------------------------------------------------------- shared helpers
+
+
+def points_of(x, name: str):
+    """``(N, 3)`` points of a ``Gaussians`` (means), a ``Frame`` (point_cloud) or an array."""
+    if isinstance(x, Gaussians):
+        pts = x.means
+    elif isinstance(x, Frame):
+        if x.point_cloud is None:
+            raise ValueError(f"{name}: this residual needs points but the Frame has no point_cloud")
+        pts = x.point_cloud
+    else:
+        pts = x if hasattr(x, "shape") else np.asarray(x)
+    return jnp.asarray(validate_points(pts, f"{name} points", allow_empty=False))
+
+
+def mask_of(mask, n: int, name: str):
+    """A boolean ``(n,)`` validity mask (all True for ``None``); ``ValueError`` on a bad shape."""
+    if mask is None:
+        return jnp.ones((n,), bool)
+    mask = jnp.asarray(mask)
+    if mask.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {tuple(mask.shape)}")
+    return mask.astype(bool)
+
+
+def sample_rows(points, mask, n_points, seed: int = 0):
+    """A deterministic random sample of ``n_points`` valid rows (all rows when ``None`` or when
+    there are fewer). Padded rows (``mask`` False) are never drawn while valid ones remain.
+
+    Returns ``(points (n, 3), mask (n,))``; jit-able (static ``n_points``).
+    """
+    N = points.shape[0]
+    if mask is None:
+        mask = jnp.ones((N,), bool)
+    if n_points is None or n_points >= N:
+        return points, mask
+    scores = jax.random.uniform(jax.random.PRNGKey(seed), (N,))
+    scores = jnp.where(mask, scores, 2.0)
+    _, idx = jax.lax.top_k(-scores, int(n_points))
+    return points[idx], mask[idx]
+
+
+def point_jacobian(sR, p, dof: int):
+    """``d(T Exp(delta) p)/d delta = sR [I, -[p]x, p]`` for source points ``p (n, 3)``:
+    ``(n, 3, dof)`` (dof 6 drops the scale column)."""
+    n = p.shape[0]
+    Jv = jnp.broadcast_to(sR, (n, 3, 3))
+    Jw = -jnp.einsum("ij,njk->nik", sR, lie.hat(p))
+    cols = [Jv, Jw]
+    if dof == 7:
+        cols.append((p @ sR.T)[:, :, None])
+    return jnp.concatenate(cols, -1)
+
+
+def plane_jacobian(sR, p, nvec, dof: int):
+    """``n^T d(T Exp(delta) p)/d delta`` for per-row vectors ``nvec (n, 3)``: ``(n, 1, dof)``.
+
+    With ``a = (sR)^T n``: ``[a, p x a, a . p]``.
+    """
+    a = nvec @ sR
+    cols = [a, jnp.cross(p, a)]
+    if dof == 7:
+        cols.append(jnp.sum(a * p, -1, keepdims=True))
+    return jnp.concatenate(cols, -1)[:, None, :]
+
+
+def map_rows(fn, arrays, chunk: int):
+    """Apply ``fn(*arrays) -> pytree of (n, ...)`` in row blocks of ``chunk`` (``lax.map``).
+
+    One call when ``n <= chunk``; otherwise rows are zero-padded to a multiple of ``chunk``, mapped
+    block by block (bounding the working set) and the padding dropped. Lossless.
+    """
+    n = arrays[0].shape[0]
+    if n <= chunk:
+        return fn(*arrays)
+    nb = -(-n // chunk)
+    pad = nb * chunk - n
+    blocks = [jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)).reshape((nb, chunk) + a.shape[1:])
+              for a in arrays]
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(blocks))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:n], out)
+
+
+def anchor_normals(points, mask, knn: int, orient: str = "propagate"):
+    """Unit normals of the valid rows of ``points`` (k-NN PCA over valid rows only, so padding
+    never enters a neighbourhood); padded rows get ``+z``. Shell-level (runs once per solve)."""
+    from splatreg.geometry.normals import estimate_anchor_normals
+
+    m = np.asarray(mask, bool)
+    if m.all():
+        return estimate_anchor_normals(points, knn=knn, orient=orient)
+    valid = np.flatnonzero(m)
+    if valid.size == 0:
+        raise ValueError("target_mask: no valid target points")
+    # Park the padded rows far away on a line (so they never enter a real neighbourhood) and
+    # estimate on the full, bucketed shape: the compiled kernels then see one shape per bucket.
+    pts = np.asarray(points)
+    lo, hi = pts[valid].min(0), pts[valid].max(0)
+    ext = float(np.max(hi - lo)) or 1.0
+    pad = np.flatnonzero(~m)
+    parked = pts.copy()
+    parked[pad] = hi + 10.0 * ext
+    parked[pad, 0] += ext * np.arange(1, pad.size + 1)
+    normals = estimate_anchor_normals(jnp.asarray(parked), knn=knn, orient=orient)
+    return jnp.where(jnp.asarray(m)[:, None], normals, jnp.zeros_like(normals).at[:, 2].set(1))
+
+
+class PreparedResidual(Residual):
+    """Base of the builtin residuals: ``residual`` / ``jacobian`` go through :meth:`prepare`
+    (with the full-quality :class:`~splatreg.quality.QualityConfig`) and the compiled-loop
+    :meth:`rows` / :meth:`linearize` (jit-compiled, cached per configuration and shapes), so both
+    layers compute the same thing. Rows the solver would ignore (padding, rejected
+    correspondences) are returned as zeros."""
+
+    def _state(self, target, source, transform):
+        from splatreg.quality import QualityConfig
+
+        return self.prepare(target, source, quality=QualityConfig(), transform=transform)
+
+    def residual(self, T, target, source):
+        T = jnp.asarray(T)
+        rows = _rows_jit(self, T, self._state(target, source, "sim3"))
+        return jnp.where(rows.mask[:, None], rows.r, 0)
+
+    def jacobian(self, T, target, source, transform: str = "se3"):
+        """Closed-form ``(n, dim, dof)`` Jacobian (``dof`` from ``transform``)."""
+        T = jnp.asarray(T)
+        rows, J = _linearize_jit(self, T, self._state(target, source, transform), transform)
+        return jnp.where(rows.mask[:, None, None], J, 0)
+
+
+@eqx.filter_jit
+def _rows_jit(res, T, state):
+    return res.rows(T, state)
+
+
+@eqx.filter_jit
+def _linearize_jit(res, T, state, transform):
+    return res.linearize(T, state, transform)

@@ -1,0 +1,174 @@
+"""ICP residual: point-to-point (3 rows per sample) or point-to-plane (1 row per sample).
+
+For each source sample ``p_i`` at pose ``T``: ``q_i = T p_i``, its nearest target point ``y_i``
+(re-found every iteration through the target's :class:`splatreg.spatial_index.SpatialIndex`,
+one exact ``k = 1`` query) and
+
+* point-to-point: ``r_i = q_i - y_i``, ``dr/d delta = sR [I, -[p_i]x, p_i]``;
+* point-to-plane: ``r_i = n_i . (q_i - y_i)`` with ``n_i`` the target normal at ``y_i``
+  (k-NN PCA, :func:`splatreg.geometry.normals.estimate_anchor_normals`),
+  ``dr/d delta = [a, p_i x a, a . p_i]``, ``a = (sR)^T n_i``
+
+(the ``p_i`` / ``a . p_i`` column only for Sim(3)). Correspondences are held fixed within one
+linearisation (their derivative vanishes at a nearest neighbour); the rows are differentiable in
+``T`` through ``q_i`` only.
+
+Rejection: ``max_correspondence_distance`` drops pairs farther than it (each dropped pair adds
+the constant ``rho(max_correspondence_distance)`` to the cost -- truncated least squares -- so a
+step cannot lower the cost by pushing points out of range); ``trim`` keeps the closest fraction
+of the remaining pairs. Diagnostics: ``rmse`` of the kept pair distances, ``overlap`` the fraction
+of valid source samples whose nearest target point lies within the overlap distance
+(``max_correspondence_distance``, else three median target point spacings).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from splatreg.core import lie
+from splatreg.residuals.base import (
+    PreparedResidual, Rows, anchor_normals, dof_of, map_rows, mask_of, plane_jacobian,
+    opt_float, opt_int, point_jacobian, points_of, sample_rows,
+)
+from splatreg.spatial_index import build_index, nearest
+
+__all__ = ["ICP", "ICPState"]
+
+_OVERLAP_SPACINGS = 3.0
+
+
+class ICPState(eqx.Module):
+    """Once-per-solve ICP state: target index / points / normals and the source sample."""
+
+    index: Any
+    target_points: Any
+    target_normals: Any
+    source_points: Any
+    source_mask: Any
+    max_distance: Any
+    trim: Any
+    overlap_distance: Any
+    chunk: int = eqx.field(static=True)
+
+
+class ICP(PreparedResidual):
+    """``ICP(point_to_plane=False, weight=1.0, robust=None, *, max_correspondence_distance=None,
+    trim=None, n_points=None, knn=None)``.
+
+    Args:
+        point_to_plane: point-to-plane (1 row, needs target normals) instead of point-to-point.
+        weight, robust: as :class:`~splatreg.residuals.base.Residual`.
+        max_correspondence_distance: absolute distance beyond which pairs are rejected (in the
+            points' units); ``None`` keeps every pair.
+        trim: keep only the closest ``trim`` fraction of pairs, in ``(0, 1]``; ``None`` = all.
+        n_points: source samples (deterministic random subset); ``None`` takes the quality
+            policy's ``n_points`` (``None`` there = every source point).
+        knn: normal-estimation neighbourhood (point-to-plane); ``None`` = the quality's ``knn``.
+    """
+
+    point_to_plane: bool = eqx.field(default=False, static=True)
+    max_correspondence_distance: Any = eqx.field(default=None, static=True)
+    trim: Any = eqx.field(default=None, static=True)
+    n_points: Any = eqx.field(default=None, static=True)
+    knn: Any = eqx.field(default=None, static=True)
+
+    def __init__(self, point_to_plane=False, weight=1.0, robust=None, *,
+                 max_correspondence_distance=None, trim=None, n_points=None, knn=None):
+        self.point_to_plane = bool(point_to_plane)
+        self.weight = weight
+        self.robust = robust
+        self.max_correspondence_distance = opt_float(
+            max_correspondence_distance, "ICP", "max_correspondence_distance")
+        self.trim = opt_float(trim, "ICP", "trim", lambda v: 0 < v <= 1, "in (0, 1]")
+        self.n_points = opt_int(n_points, "ICP", "n_points", 1)
+        self.knn = opt_int(knn, "ICP", "knn", 3)
+
+    def dim(self) -> int:
+        return 1 if self.point_to_plane else 3
+
+    def requires(self) -> frozenset:
+        return frozenset({"target_points", "source_points"})
+
+    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+        dof_of(transform)
+        tp = points_of(target, "target")
+        tmask = mask_of(target_mask, tp.shape[0], "target_mask")
+        index = build_index(tp, mask=None if target_mask is None else tmask)
+        normals = None
+        if self.point_to_plane:
+            # the sign of a normal cancels in r^2 and J^T r: skip the orientation pass
+            normals = anchor_normals(tp, tmask, self.knn or quality.knn, orient="centroid")
+        src = points_of(source, "source")
+        n = self.n_points if self.n_points is not None else quality.n_points
+        sp, sm = sample_rows(src, mask_of(source_mask, src.shape[0], "source_mask"), n)
+        dt = tp.dtype
+        tau = None if self.max_correspondence_distance is None else \
+            jnp.asarray(self.max_correspondence_distance, dt)
+        overlap = tau if tau is not None else _OVERLAP_SPACINGS * _spacing(index, tp, dt)
+        trim = None if self.trim is None else jnp.asarray(self.trim, dt)
+        return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, chunk=quality.jac_row_chunk)
+
+    def _eval(self, T, state: ICPState, dof: int):
+        sR = T[:3, :3]
+        p2l = self.point_to_plane
+
+        def block(p):
+            q = lie.act(T, p)
+            idx, dist = nearest(state.index, jax.lax.stop_gradient(q))
+            y = state.target_points[idx]
+            if p2l:
+                nrm = state.target_normals[idx]
+                r = jnp.sum(nrm * (q - y), -1, keepdims=True)
+                J = plane_jacobian(sR, p, nrm, dof) if dof else None
+            else:
+                r = q - y
+                J = point_jacobian(sR, p, dof) if dof else None
+            return r, J, dist
+
+        r, J, dist = map_rows(block, (state.source_points,), state.chunk)
+        return _select(r, dist, state), J
+
+    def rows(self, T, state: ICPState) -> Rows:
+        return self._eval(T, state, 0)[0]
+
+    def linearize(self, T, state: ICPState, transform: str):
+        return self._eval(T, state, dof_of(transform))
+
+
+def _select(r, dist, state: ICPState) -> Rows:
+    """Masks (padding, max distance, trimming), the truncation floor and the diagnostics."""
+    dist = jax.lax.stop_gradient(dist)
+    valid = state.source_mask & jnp.isfinite(dist)
+    keep = valid
+    n_floor, floor = 0, 0.0
+    if state.max_distance is not None:
+        keep = valid & (dist <= state.max_distance)
+        n_floor, floor = jnp.sum(valid & ~keep), state.max_distance
+    if state.trim is not None:  # keep the k closest by rank (ties cannot over-keep)
+        n_keep = jnp.sum(keep)
+        k = jnp.maximum(jnp.floor(state.trim * n_keep).astype(jnp.int32), 1)
+        order = jnp.argsort(jnp.where(keep, dist, jnp.inf))
+        ar = jnp.arange(order.shape[0], dtype=jnp.int32)
+        rank = jnp.zeros_like(ar).at[order].set(ar)
+        keep = keep & (rank < k)
+    n_keep = jnp.sum(keep)
+    n_valid = jnp.maximum(jnp.sum(valid), 1)
+    stats = {
+        "rmse": jnp.sqrt(jnp.sum(jnp.where(keep, dist * dist, 0)) / jnp.maximum(n_keep, 1)),
+        "overlap": jnp.sum(valid & (dist <= state.overlap_distance)) / n_valid,
+        "n_inliers": n_keep,
+    }
+    return Rows(r, keep, stats, n_floor, floor)
+
+
+def _spacing(index, points, dtype):
+    """Typical target point spacing: the index's median-spacing estimate (a bounding-box
+    estimate when every point coincides)."""
+    s = jnp.asarray(getattr(index, "spacing", 0.0), dtype)
+    ext = jnp.max(points, 0) - jnp.min(points, 0)
+    box = (jnp.prod(jnp.maximum(ext, 1e-12)) / points.shape[0]) ** (1 / 3)
+    return jnp.where(s > 0, s, box).astype(dtype)

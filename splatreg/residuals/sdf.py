@@ -1,0 +1,179 @@
+"""Gaussian-SDF residual: the target's signed-distance proxy at transformed source samples.
+
+``r_i = d(T p_i)`` with ``d`` the Gaussian-SDF field of the target
+(:mod:`splatreg.geometry.gaussian_sdf`: anchors = target means, outward anchor normals,
+bandwidth ``sigma``), one row per source sample. The field returns ``d`` and its exact gradient
+``grad d`` in closed form, so the Jacobian needs no autodiff::
+
+    dr/d delta = grad d(T p)^T  d(T Exp(delta) p)/d delta = [a, p x a, a . p],  a = (sR)^T grad d
+
+(the last column only for Sim(3)). Prepared once per solve: anchor normals (k-NN PCA, outward),
+anchor weights, ``sigma`` (auto: twice the median Gaussian scale of the target), the source
+sample and, for the truncated field, a spatial index over the anchors.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core import lie
+from splatreg.core.types import Gaussians
+from splatreg.geometry.gaussian_sdf import sdf_field, sdf_field_trunc
+from splatreg.residuals.base import (
+    PreparedResidual, Rows, anchor_normals, dof_of, map_rows, mask_of, opt_float, opt_int,
+    plane_jacobian, points_of, sample_rows,
+)
+from splatreg.spatial_index import build_index
+
+__all__ = ["SDF", "SDFState", "auto_sdf_sigma"]
+
+_SIGMA_MULT = 2.0
+
+
+class SDFState(eqx.Module):
+    """Once-per-solve SDF state (target field inputs and the source sample)."""
+
+    anchors: Any
+    normals: Any
+    weights: Any
+    anchor_mask: Any
+    sigma: Any
+    trunc_sigmas: Any
+    index: Any
+    source_points: Any
+    source_mask: Any
+    k: int = eqx.field(static=True)
+    chunk: int = eqx.field(static=True)
+    sdf_chunk: int = eqx.field(static=True)
+
+
+def auto_sdf_sigma(target: Gaussians, mask=None):
+    """``2 x`` the median Gaussian scale (per Gaussian its largest linear axis), the same rule
+    as ``register``'s default residual set."""
+    # host-side numpy: no per-size compilation before the solve (shapes stay bucketed)
+    raw = np.asarray(target.scales)
+    s = (np.exp(raw) if target.log_scales else raw).max(-1)
+    if mask is not None:
+        s = s[np.asarray(mask, bool)]
+    sigma = jnp.asarray(_SIGMA_MULT * np.median(s), raw.dtype)
+    if not bool(jnp.isfinite(sigma) & (sigma > 0)):
+        raise ValueError(
+            "SDF(sigma=None): cannot derive sigma from the target's scales (median scale is "
+            f"{float(sigma) / _SIGMA_MULT!r}); pass sigma= explicitly"
+        )
+    return sigma
+
+
+class SDF(PreparedResidual):
+    """``SDF(sigma=None, weight=1.0, n_points=None, *, robust=None, trunc_sigmas=None,
+    use_opacity=False, knn=None)``.
+
+    Args:
+        sigma: kernel bandwidth in the target's units; ``None`` (or ``"auto"``) derives it as
+            twice the target's median Gaussian scale (needs a ``Gaussians`` target).
+        weight, robust: as :class:`~splatreg.residuals.base.Residual`.
+        n_points: source samples (deterministic random subset); ``None`` takes the quality
+            policy's ``n_points`` (``None`` there = every source point).
+        trunc_sigmas: ``None`` evaluates the full field (every anchor); a value keeps each
+            query's ``k`` nearest anchors (through a spatial index) within
+            ``trunc_sigmas * sigma`` -- the fast tracking path.
+        use_opacity: weight each anchor by ``sigmoid(opacity)`` (opacities are stored logits).
+        knn: normal-estimation neighbourhood and truncated top-k size; ``None`` = quality's.
+    """
+
+    sigma: Any = eqx.field(default=None, static=True)
+    n_points: Any = eqx.field(default=None, static=True)
+    trunc_sigmas: Any = eqx.field(default=None, static=True)
+    use_opacity: bool = eqx.field(default=False, static=True)
+    knn: Any = eqx.field(default=None, static=True)
+
+    def __init__(self, sigma=None, weight=1.0, n_points=None, *, robust=None, trunc_sigmas=None,
+                 use_opacity=False, knn=None):
+        auto = isinstance(sigma, str) and sigma == "auto"
+        self.sigma = None if auto else opt_float(sigma, "SDF", "sigma")
+        self.weight = weight
+        self.n_points = opt_int(n_points, "SDF", "n_points", 1)
+        self.robust = robust
+        self.trunc_sigmas = opt_float(trunc_sigmas, "SDF", "trunc_sigmas")
+        self.use_opacity = bool(use_opacity)
+        self.knn = opt_int(knn, "SDF", "knn", 3)
+
+    def dim(self) -> int:
+        return 1
+
+    def requires(self) -> frozenset:
+        need = {"target_points", "source_points"}
+        if self.sigma is None or self.use_opacity:
+            need.add("target_gaussians")
+        return frozenset(need)
+
+    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+        dof_of(transform)
+        anchors = points_of(target, "target")
+        tmask = mask_of(target_mask, anchors.shape[0], "target_mask")
+        knn = self.knn or quality.knn
+        normals = anchor_normals(anchors, tmask, knn, orient="propagate")
+        weights = None
+        if self.use_opacity:
+            if not isinstance(target, Gaussians):
+                raise ValueError("SDF(use_opacity=True) needs a Gaussians target (its opacities)")
+            op = jnp.reshape(jnp.asarray(target.opacities, anchors.dtype), (-1,))
+            weights = jax.nn.sigmoid(op)
+        if self.sigma is None:
+            if not isinstance(target, Gaussians):
+                raise ValueError(
+                    "SDF(sigma=None) derives sigma from the target's Gaussian scales, but the "
+                    f"target is a {type(target).__name__}; pass sigma= explicitly"
+                )
+            sigma = auto_sdf_sigma(target, None if target_mask is None else tmask)
+        else:
+            sigma = self.sigma
+        index, trunc = None, None
+        if self.trunc_sigmas is not None:
+            index = build_index(anchors, mask=tmask)
+            trunc = jnp.asarray(self.trunc_sigmas, anchors.dtype)
+        src = points_of(source, "source")
+        n = self.n_points if self.n_points is not None else quality.n_points
+        sp, sm = sample_rows(src, mask_of(source_mask, src.shape[0], "source_mask"), n)
+        return SDFState(
+            anchors, normals, weights, tmask, jnp.asarray(sigma, anchors.dtype), trunc, index,
+            sp, sm, k=min(knn, int(anchors.shape[0])), chunk=quality.jac_row_chunk,
+            sdf_chunk=quality.sdf_chunk_size,
+        )
+
+    def _field(self, state: SDFState, q):
+        if state.trunc_sigmas is None:
+            return sdf_field(state.anchors, state.normals, state.weights, q, state.sigma,
+                             chunk_size=state.sdf_chunk, anchor_mask=state.anchor_mask)
+        return sdf_field_trunc(state.anchors, state.normals, state.weights, q, state.sigma,
+                               k=state.k, trunc_sigmas=state.trunc_sigmas, index=state.index,
+                               chunk_size=state.sdf_chunk, anchor_mask=state.anchor_mask)
+
+    def _eval(self, T, state: SDFState, dof):
+        sR = T[:3, :3]
+
+        def block(p):
+            q = lie.act(T, p)
+            d, grad = self._field(state, jax.lax.stop_gradient(q))
+            d, grad = jax.lax.stop_gradient(d), jax.lax.stop_gradient(grad)
+            # value d, derivative grad d . dq (exact first order; keeps rows differentiable)
+            r = d + jnp.sum(grad * (q - jax.lax.stop_gradient(q)), -1)
+            J = plane_jacobian(sR, p, grad, dof) if dof else None
+            return r[:, None], J
+
+        r, J = map_rows(block, (state.source_points,), state.chunk)
+        m = state.source_mask & jnp.isfinite(r[:, 0])
+        cnt = jnp.maximum(jnp.sum(m), 1)
+        rmse = jnp.sqrt(jnp.sum(jnp.where(m, r[:, 0] ** 2, 0)) / cnt)
+        return Rows(r, m, {"rmse": rmse}), J
+
+    def rows(self, T, state: SDFState) -> Rows:
+        return self._eval(T, state, 0)[0]
+
+    def linearize(self, T, state: SDFState, transform: str):
+        return self._eval(T, state, dof_of(transform))

@@ -1,0 +1,275 @@
+"""What every solver shares: the :class:`Solver` step interface and the prepared objective.
+
+* :class:`Solver` solves the damped normal equations ``(J^T W J + lambda D) delta = -J^T W r``
+  for one step (:class:`DenseSolver` is the default: a dense LU solve of the 6x6 / 7x7 system).
+* :func:`prepare_objective` validates the inputs, resolves the quality policy and runs every
+  residual's ``prepare`` **once** (target index, normals, source sample), returning an
+  :class:`Objective` pytree.
+* :func:`evaluate` is the one assembly path for every residual term, used inside the compiled
+  loops: rows and Jacobians from each residual, masked rows zeroed, the robust IRLS weight and the
+  residual ``weight`` applied exactly once, ``J^T W J`` / ``J^T W r`` accumulated (``dof x dof``),
+  and the cost ``sum_k weight_k * (sum_i rho_k(||r_ki||) + n_floor_k * rho_k(floor_k))`` with
+  ``rho(e) = e^2 / 2`` without a robust kernel.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, NamedTuple, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core.types import Frame, Gaussians
+from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.residuals.base import Residual, dof_of, points_of, resolve_robust
+
+__all__ = [
+    "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation",
+    "prepare_objective", "evaluate", "tangent_scale", "prepared_dtype",
+]
+
+
+class NormalEquations(NamedTuple):
+    """One damped step problem: ``(H + damping * diag(D)) delta = -g``.
+
+    ``H = J^T W J`` ``(dof, dof)``, ``g = J^T W r`` ``(dof,)``, ``damping`` the LM ``lambda``,
+    ``D`` ``(dof,)`` the (Marquardt) diagonal scaling.
+    """
+
+    H: Any
+    g: Any
+    damping: Any
+    D: Any
+
+
+class Solver(eqx.Module):
+    """Step solver plugged into the builtin Levenberg-Marquardt (pure, jit-able)."""
+
+    @abc.abstractmethod
+    def solve(self, problem: NormalEquations):
+        """Solve the damped normal equations ``(J^T W J + lambda D) delta = -J^T W r``; return
+        ``delta`` ``(dof,)``."""
+
+
+class DenseSolver(Solver):
+    """Dense LU solve of the small damped system (the default)."""
+
+    def solve(self, problem: NormalEquations):
+        A = problem.H + jnp.diag(problem.damping * problem.D)
+        return -jnp.linalg.solve(A, problem.g)
+
+
+class Objective(eqx.Module):
+    """A prepared least-squares objective: residual configs, their once-per-solve states, the
+    transform kind and the length scale used to make the translation tangent dimensionless."""
+
+    residuals: tuple
+    states: tuple
+    length_scale: Any
+    transform: str = eqx.field(static=True)
+
+    @property
+    def dof(self) -> int:
+        return dof_of(self.transform)
+
+
+class Evaluation(NamedTuple):
+    """Assembled objective at one pose (all small arrays; safe to carry in a loop)."""
+
+    H: Any  # (dof, dof) J^T W J
+    g: Any  # (dof,) J^T W r
+    cost: Any  # scalar, robust scales of this pose
+    cost_ref: Any  # scalar, robust scales handed in (for accept / reject)
+    scales: Any  # (n_res,) robust scales used (1 where no kernel)
+    terms: Any  # (n_res,) per-residual cost
+    n_valid: Any  # (n_res,) valid rows per residual
+    stats: tuple  # per-residual dict of scalar diagnostics
+
+
+def tangent_scale(length_scale, dof: int, dtype):
+    """Per-dof scale ``[L, L, L, 1, 1, 1(, 1)]``: ``delta / scale`` is dimensionless."""
+    one = jnp.ones((dof - 3,), dtype)
+    return jnp.concatenate([jnp.full((3,), length_scale, dtype), one])
+
+
+# --------------------------------------------------------------------------- assembly
+
+
+def _robust_scale(kernel, e, mask):
+    """Adaptive ``tuning * 1.4826 * median(e)`` over valid rows, or the kernel's fixed scale."""
+    dtype = e.dtype
+    if kernel is None:
+        return jnp.ones((), dtype)
+    if kernel.scale is not None:
+        return jnp.asarray(kernel.scale, dtype)
+    k = jnp.sum(mask)
+    srt = jnp.sort(jnp.where(mask, e, jnp.inf))
+    med = srt[jnp.maximum((k - 1) // 2, 0)]
+    s = kernel.tuning * 1.4826 * jnp.where(k > 0, med, 1.0)
+    return jnp.maximum(s, jnp.finfo(dtype).tiny ** 0.5)
+
+
+def _rho(kernel, e2, s):
+    if kernel is None:
+        return 0.5 * e2
+    return kernel.rho(jnp.sqrt(e2), s)
+
+
+def _one_term(res: Residual, state, T, transform: str, ref_scale):
+    rows, J = res.linearize(T, state, transform)
+    m = rows.mask
+    r = jnp.where(m[:, None], rows.r, 0)
+    J = jnp.where(m[:, None, None], J, 0)
+    e2 = jnp.sum(r * r, -1)
+    kernel = resolve_robust(res.robust)
+    s = _robust_scale(kernel, jnp.sqrt(e2), m)
+    s_ref = s if ref_scale is None else ref_scale
+    w = jnp.asarray(res.weight, r.dtype)
+    fl2 = jnp.asarray(rows.floor_value, r.dtype) ** 2
+    nf = jnp.asarray(rows.n_floor, r.dtype)
+
+    def cost_at(scale):
+        rows_cost = jnp.sum(jnp.where(m, _rho(kernel, e2, scale), 0))
+        return w * (rows_cost + nf * _rho(kernel, fl2, scale))
+
+    irls = jnp.ones_like(e2) if kernel is None else kernel.irls_weight(jnp.sqrt(e2), s)
+    wr = w * jnp.where(m, irls, 0)
+    H = jnp.einsum("nki,n,nkj->ij", J, wr, J)
+    g = jnp.einsum("nki,n,nk->i", J, wr, r)
+    return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), rows.stats
+
+
+def evaluate(objective: Objective, T, ref_scales=None) -> Evaluation:
+    """Assemble the weighted, robustified normal equations and cost at pose ``T``.
+
+    ``ref_scales`` (``(n_res,)``) are the robust scales of the current iterate: ``cost_ref`` uses
+    them so a trial step is compared with the current cost under the same loss.
+    """
+    parts = []
+    for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
+        ref = None if ref_scales is None else ref_scales[k]
+        parts.append(_one_term(res, st, T, objective.transform, ref))
+    H = sum(p[0] for p in parts)
+    g = sum(p[1] for p in parts)
+    terms = jnp.stack([p[2] for p in parts])
+    terms_ref = jnp.stack([p[3] for p in parts])
+    return Evaluation(
+        H=H, g=g, cost=jnp.sum(terms), cost_ref=jnp.sum(terms_ref),
+        scales=jnp.stack([jnp.asarray(p[4], T.dtype) for p in parts]), terms=terms,
+        n_valid=jnp.stack([p[5] for p in parts]), stats=tuple(p[6] for p in parts),
+    )
+
+
+# --------------------------------------------------------------------------- preparation
+
+
+def _as_residual_tuple(residuals) -> tuple:
+    if isinstance(residuals, Residual):
+        residuals = (residuals,)
+    if isinstance(residuals, (str, bytes)) or not isinstance(residuals, Sequence):
+        raise ValueError(
+            f"residuals: expected a non-empty sequence of Residual, got {type(residuals).__name__}"
+        )
+    residuals = tuple(residuals)
+    if not residuals:
+        raise ValueError("residuals: empty list; pass at least one Residual")
+    for i, r in enumerate(residuals):
+        if not isinstance(r, Residual):
+            raise ValueError(f"residuals[{i}]: expected a Residual, got {type(r).__name__}")
+    return residuals
+
+
+def _check_requires(res: Residual, i: int, target, source) -> None:
+    for need in res.requires():
+        side, _, what = need.partition("_")
+        if need in ("target_gaussians", "source_gaussians"):
+            obj = target if side == "target" else source
+            if not isinstance(obj, Gaussians):
+                raise ValueError(
+                    f"residuals[{i}] ({type(res).__name__}) needs {side} to be a Gaussians, "
+                    f"got {type(obj).__name__}"
+                )
+        elif need in ("target_points", "source_points"):
+            points_of(target if side == "target" else source, side)
+        elif isinstance(source, Frame) and getattr(source, need, None) is None:
+            raise ValueError(
+                f"residuals[{i}] ({type(res).__name__}) needs source Frame field {need!r}"
+            )
+
+
+def _count(x):
+    if isinstance(x, Gaussians):
+        return len(x)
+    if isinstance(x, Frame):
+        return None if x.point_cloud is None else int(np.shape(x.point_cloud)[0])
+    shape = np.shape(x) if hasattr(x, "shape") else None
+    return int(shape[0]) if shape and len(shape) == 2 else None
+
+
+def _dtype_of(target, source):
+    for x in (source, target):
+        arr = x.means if isinstance(x, Gaussians) else getattr(x, "point_cloud", x)
+        if hasattr(arr, "dtype") and jnp.issubdtype(arr.dtype, jnp.floating):
+            return jnp.dtype(arr.dtype)
+    return jnp.dtype(jnp.result_type(float))  # JAX's default float (float64 under x64)
+
+
+def _length_scale(source, target, source_mask, dtype):
+    for x, m in ((source, source_mask), (target, None)):
+        try:
+            p = points_of(x, "source")
+        except ValueError:
+            continue
+        m = jnp.ones(p.shape[:1], bool) if m is None else jnp.asarray(m, bool)
+        c = jnp.sum(jnp.where(m[:, None], p, 0), 0) / jnp.maximum(jnp.sum(m), 1)
+        d2 = jnp.sum(jnp.where(m[:, None], (p - c) ** 2, 0)) / jnp.maximum(jnp.sum(m), 1)
+        L = jnp.sqrt(d2)
+        return jnp.where(L > 0, L, 1.0).astype(dtype)
+    return jnp.ones((), dtype)
+
+
+def prepare_objective(residuals, target, source, *, transform: str = "se3", quality="full",
+                      target_mask=None, source_mask=None):
+    """Validate inputs and prepare every residual once.
+
+    Args:
+        residuals: a :class:`Residual` or a non-empty sequence of them.
+        target, source: what the residuals read (``Gaussians``, ``Frame`` or ``(N, 3)`` points).
+        transform: ``"se3"`` or ``"sim3"``.
+        quality: anything :func:`splatreg.quality.resolve_quality` accepts (resolved here with
+            the target / source sizes).
+        target_mask, source_mask: optional boolean ``(N,)`` validity masks (padded rows False).
+
+    Returns:
+        ``(objective, quality_config)``.
+
+    Raises:
+        ValueError: bad residual list, transform, quality, masks, or a residual whose
+            ``requires()`` is not met by the inputs.
+    """
+    residuals = _as_residual_tuple(residuals)
+    dof_of(transform)
+    for i, r in enumerate(residuals):
+        _check_requires(r, i, target, source)
+    if isinstance(quality, QualityConfig):
+        q = quality
+    else:
+        q = resolve_quality(quality, target_anchors=_count(target), source_anchors=_count(source))
+    dtype = _dtype_of(target, source)
+    states = tuple(
+        r.prepare(target, source, quality=q, transform=transform,
+                  target_mask=target_mask, source_mask=source_mask)
+        for r in residuals
+    )
+    residuals = tuple(eqx.tree_at(lambda x: x.weight, r, jnp.asarray(r.weight, dtype))
+                      for r in residuals)
+    L = _length_scale(source, target, source_mask, dtype)
+    return Objective(residuals, states, L, transform), q
+
+
+def prepared_dtype(objective: Objective):
+    """Floating dtype of an objective (that of its length scale)."""
+    return jnp.asarray(objective.length_scale).dtype
+

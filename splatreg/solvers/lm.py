@@ -1,0 +1,333 @@
+"""The builtin Levenberg-Marquardt: one ``lax.while_loop`` under ``jit``.
+
+Entry points:
+
+* :func:`run_lm` -- the shell. Validates, resolves quality, prepares every residual once
+  (:func:`splatreg.solvers.base.prepare_objective`), runs the compiled core and returns
+  ``(T, info)`` with plain-Python diagnostics. ``splatreg.register`` calls this (through
+  :func:`splatreg.solvers.solve`).
+* :func:`lm_solve` -- the pure compiled core over a prepared
+  :class:`~splatreg.solvers.base.Objective`: jit / vmap-able (use ``equinox.filter_jit`` /
+  ``equinox.filter_vmap`` when residual configs hold non-array fields), returns an
+  :class:`LMResult` pytree.
+
+Each iteration (the four visible steps of ICP, inside the loop):
+
+1. **associate + linearise** at the trial pose: every residual re-finds its correspondences
+   (spatial-index nearest neighbour for ICP) and returns rows and Jacobians (closed form for ICP
+   and SDF, ``jax.jacfwd`` over the tangent otherwise);
+2. **build** ``J^T W J`` and ``J^T W r`` (``dof x dof``) with the IRLS robust weight and the
+   residual weight applied once (:func:`splatreg.solvers.base.evaluate`);
+3. **solve** ``(J^T W J + lambda diag(D)) delta = -J^T W r`` (Marquardt scaling ``D = diag(H)``,
+   floored) with the plugged :class:`~splatreg.solvers.base.Solver`;
+4. **update** ``T <- T @ Exp(delta)`` if the trial cost (under the current robust scales) is
+   lower (then ``lambda /= factor``), else keep ``T`` and ``lambda *= factor``; test convergence.
+
+The trial pose's linearisation is reused as the next iterate's when accepted, so one iteration
+costs one correspondence search and one assembly.
+
+Stopping (``info["stop_reason"]``): ``"converged_step"`` (scaled step norm ``<= xtol``, accepted
+or not -- a step that small no longer moves the pose; the translation part is divided by the
+source's RMS radius), ``"converged_cost"`` (an accepted step
+decreased the cost by ``<= ftol * cost``), ``"converged_gradient"`` (scaled gradient
+``<= gtol * cost``, e.g. an exact fit), ``"max_iters"``, ``"nonfinite"`` (the initial cost is NaN
+/ Inf) and ``"stalled"`` (damping exceeded ``lambda_max`` without a decrease). The first three
+set ``converged``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core import lie
+from splatreg.core.types import validate_transform
+from splatreg.solvers.base import (
+    DenseSolver, Evaluation, NormalEquations, Objective, Solver, evaluate, prepare_objective,
+    prepared_dtype, tangent_scale,
+)
+
+__all__ = [
+    "LMParams", "LMResult", "lm_params", "lm_solve", "run_lm", "STOP_REASONS", "CONVERGED_REASONS",
+    "lm_info", "initial_pose",
+]
+
+(RUNNING, CONVERGED_STEP, CONVERGED_COST, CONVERGED_GRADIENT, MAX_ITERS, NONFINITE,
+ STALLED) = range(7)
+STOP_REASONS = ("running", "converged_step", "converged_cost", "converged_gradient", "max_iters",
+                "nonfinite", "stalled")
+CONVERGED_REASONS = frozenset({"converged_step", "converged_cost", "converged_gradient"})
+
+
+class LMParams(NamedTuple):
+    """Traced LM settings (changing them never recompiles)."""
+
+    xtol: Any
+    ftol: Any
+    gtol: Any
+    lambda_init: Any
+    lambda_factor: Any
+    lambda_min: Any
+    lambda_max: Any
+
+
+def lm_params(dtype=jnp.float32, *, xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4,
+              lambda_factor=10.0, lambda_min=1e-12, lambda_max=1e12) -> LMParams:
+    """Build :class:`LMParams` in ``dtype``. ``xtol`` is floored at ``10 * eps`` and ``ftol`` at
+    ``2 * eps`` of the dtype (a float32 solve cannot resolve finer steps or relative decreases)."""
+    for name, v in (("xtol", xtol), ("ftol", ftol), ("gtol", gtol), ("lambda_init", lambda_init),
+                    ("lambda_min", lambda_min), ("lambda_max", lambda_max)):
+        if not isinstance(v, jax.core.Tracer) and not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
+    if not isinstance(lambda_factor, jax.core.Tracer) and not lambda_factor > 1:
+        raise ValueError(f"lambda_factor: expected > 1, got {lambda_factor!r}")
+    eps = float(jnp.finfo(dtype).eps)
+    a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return LMParams(a(jnp.maximum(xtol, 10 * eps)), a(jnp.maximum(ftol, 2 * eps)), a(gtol),
+                    a(lambda_init), a(lambda_factor), a(lambda_min), a(lambda_max))
+
+
+class LMResult(NamedTuple):
+    """Output of :func:`lm_solve` (a pytree of arrays)."""
+
+    T: Any  # (4, 4) final pose
+    cost: Any  # final cost
+    cost_history: Any  # (max_iters + 1,) cost after each iteration, NaN past n_iters
+    n_iters: Any
+    n_accepted: Any
+    reason: Any  # index into STOP_REASONS
+    converged: Any
+    damping: Any  # final lambda
+    step_norm: Any  # scaled norm of the last step
+    information: Any  # (dof, dof) J^T W J at the final pose
+    covariance: Any  # (dof, dof) inverse information (NaN when singular)
+    covariance_ok: Any  # False when the information matrix is singular / ill-conditioned
+    terms: Any  # (n_res,) per-residual cost at the final pose
+    n_valid: Any  # (n_res,) valid rows per residual at the final pose
+    stats: tuple  # per-residual scalar diagnostics at the final pose
+
+
+class _Carry(NamedTuple):
+    T: Any
+    ev: Evaluation
+    lam: Any
+    it: Any
+    n_acc: Any
+    reason: Any
+    hist: Any
+    step: Any
+
+
+def _damping_diag(H):
+    """Marquardt scaling ``diag(H)``, floored at ``1e-9 max(diag(H))`` so an unconstrained
+    direction (a zero column) still gets damped."""
+    d = jnp.diag(H)
+    return jnp.maximum(d, 1e-9 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
+
+
+def _grad_small(ev: Evaluation, scale, params: LMParams):
+    g = jnp.max(jnp.abs(ev.g * scale))
+    return g <= params.gtol * ev.cost + jnp.finfo(ev.cost.dtype).tiny
+
+
+def _step(objective: Objective, solver: Solver, params: LMParams, scale, c: _Carry) -> _Carry:
+    ev = c.ev
+    delta = solver.solve(NormalEquations(ev.H, ev.g, c.lam, _damping_diag(ev.H)))
+    finite_step = jnp.all(jnp.isfinite(delta))
+    delta = jnp.where(finite_step, delta, 0)
+    T_try = lie.retract(c.T, delta)
+    ev_try = evaluate(objective, T_try, ev.scales)
+    accept = finite_step & jnp.isfinite(ev_try.cost) & (ev_try.cost_ref < ev.cost)
+    step = jnp.linalg.norm(delta / scale)
+    decrease = ev.cost - ev_try.cost_ref
+    T = jnp.where(accept, T_try, c.T)
+    new_ev = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), ev_try, ev)
+    lam = jnp.where(accept, jnp.maximum(c.lam / params.lambda_factor, params.lambda_min),
+                    c.lam * params.lambda_factor)
+    reason = jnp.select(
+        [finite_step & (step <= params.xtol),
+         accept & (decrease <= params.ftol * ev.cost),
+         accept & _grad_small(new_ev, scale, params),
+         lam > params.lambda_max],
+        [CONVERGED_STEP, CONVERGED_COST, CONVERGED_GRADIENT, STALLED], RUNNING,
+    ).astype(jnp.int32)
+    it = c.it + 1
+    hist = c.hist.at[it].set(new_ev.cost)
+    return _Carry(T, new_ev, lam, it, c.n_acc + accept.astype(jnp.int32), reason, hist, step)
+
+
+def _covariance(H, scale):
+    """Inverse of ``H`` when the dimensionless ``S H S`` is well conditioned, else NaN + flag."""
+    Hs = H * scale[:, None] * scale[None, :]
+    ev = jnp.linalg.eigvalsh(Hs)
+    rcond = 1e3 * jnp.finfo(H.dtype).eps
+    ok = jnp.all(jnp.isfinite(Hs)) & (ev[-1] > 0) & (ev[0] > rcond * ev[-1])
+    inv = jnp.linalg.inv(jnp.where(ok, H, jnp.eye(H.shape[0], dtype=H.dtype)))
+    return jnp.where(ok, inv, jnp.nan), ok
+
+
+def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_iters: int = 50,
+             solver: Solver | None = None) -> LMResult:
+    """Pure compiled LM over a prepared objective (see the module docstring).
+
+    Args:
+        objective: from :func:`splatreg.solvers.base.prepare_objective`.
+        T0: ``(4, 4)`` initial pose (the objective's dtype).
+        params: :class:`LMParams` (traced); ``None`` uses :func:`lm_params` defaults.
+        max_iters: iteration cap (static: sizes the cost history).
+        solver: step :class:`~splatreg.solvers.base.Solver` (default :class:`DenseSolver`).
+
+    Returns:
+        :class:`LMResult`.
+    """
+    dtype = prepared_dtype(objective)
+    params = lm_params(dtype) if params is None else params
+    solver = DenseSolver() if solver is None else solver
+    T0 = jnp.asarray(T0, dtype)
+    scale = tangent_scale(objective.length_scale, objective.dof, dtype)
+    ev0 = evaluate(objective, T0)
+    reason0 = jnp.where(~jnp.isfinite(ev0.cost), NONFINITE,
+                        jnp.where(_grad_small(ev0, scale, params), CONVERGED_GRADIENT, RUNNING))
+    hist = jnp.full((max_iters + 1,), jnp.nan, dtype).at[0].set(ev0.cost)
+    c0 = _Carry(T0, ev0, params.lambda_init, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32),
+                jnp.asarray(reason0, jnp.int32), hist, jnp.asarray(jnp.inf, dtype))
+    c = jax.lax.while_loop(
+        lambda c: (c.reason == RUNNING) & (c.it < max_iters),
+        lambda c: _step(objective, solver, params, scale, c), c0,
+    )
+    reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
+    cov, ok = _covariance(c.ev.H, scale)
+    converged = (reason >= CONVERGED_STEP) & (reason <= CONVERGED_GRADIENT)
+    return LMResult(
+        T=c.T, cost=c.ev.cost, cost_history=c.hist, n_iters=c.it, n_accepted=c.n_acc,
+        reason=reason, converged=converged, damping=c.lam, step_norm=c.step,
+        information=c.ev.H, covariance=cov, covariance_ok=ok, terms=c.ev.terms,
+        n_valid=c.ev.n_valid, stats=c.ev.stats,
+    )
+
+
+_lm_jit = eqx.filter_jit(lm_solve)
+
+
+# --------------------------------------------------------------------------- shell
+
+
+def initial_pose(T0, dtype):
+    """``T0`` (``None`` -> identity) validated as a finite ``(4, 4)`` and cast to ``dtype``."""
+    if T0 is None:
+        return jnp.eye(4, dtype=dtype)
+    T0 = validate_transform(T0 if hasattr(T0, "shape") else np.asarray(T0), "T0")
+    if tuple(T0.shape) != (4, 4):
+        raise ValueError(f"T0: expected a single (4, 4) transform, got shape {tuple(T0.shape)}")
+    return jnp.asarray(T0, dtype)
+
+
+def _check_max_iters(max_iters, default: int) -> int:
+    if max_iters is None:
+        return default
+    if isinstance(max_iters, bool) or not hasattr(max_iters, "__index__") or max_iters < 0:
+        raise ValueError(f"max_iters: expected an int >= 0 or None, got {max_iters!r}")
+    return int(max_iters)
+
+
+def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,
+           quality="full", solver: Solver | None = None, target_mask=None, source_mask=None,
+           xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4):
+    """Register ``source`` onto ``target`` with the builtin LM; returns ``(T, info)``.
+
+    Args:
+        residuals: a :class:`~splatreg.residuals.Residual` or a sequence of them.
+        target, source: ``Gaussians``, ``Frame`` or ``(N, 3)`` points, handed to each residual.
+        T0: initial ``(4, 4)`` pose (``None`` = identity); taking source into the target frame.
+        transform: ``"se3"`` (dof 6) or ``"sim3"`` (dof 7).
+        max_iters: iteration cap; ``None`` takes ``quality.max_iters``.
+        quality: anything :func:`splatreg.quality.resolve_quality` accepts.
+        solver: step solver (default :class:`~splatreg.solvers.base.DenseSolver`).
+        target_mask, source_mask: optional ``(N,)`` bool validity masks (padding False).
+        xtol, ftol, gtol, lambda_init: convergence tolerances and initial damping (traced).
+
+    Returns:
+        ``(T, info)``: ``T`` the ``(4, 4)`` pose (input dtype); ``info`` a dict with ``cost``,
+        ``cost_history`` (numpy, ``n_iters + 1`` entries), ``n_iters``, ``n_accepted``,
+        ``converged``, ``stop_reason``, ``rmse`` / ``overlap`` (of the first ICP-like term, else
+        ``None``), ``scale``, ``information`` (numpy ``(dof, dof)`` ``J^T W J``),
+        ``covariance`` (its inverse, ``None`` when singular), ``residuals`` (per-term breakdown:
+        ``type``, ``weight``, ``cost``, ``n_valid`` and the term's diagnostics), ``timings``
+        (``prepare_s``, ``solve_s`` incl. any compilation, ``total_s``), ``quality`` (label),
+        ``transform``, ``backend`` (``"builtin"``), ``damping``.
+
+    Raises:
+        ValueError: bad residuals, inputs, transform, quality, ``T0`` or ``max_iters``.
+    """
+    t0 = time.perf_counter()
+    objective, q = prepare_objective(residuals, target, source, transform=transform,
+                                     quality=quality, target_mask=target_mask,
+                                     source_mask=source_mask)
+    dtype = prepared_dtype(objective)
+    T0 = initial_pose(T0, dtype)
+    iters = _check_max_iters(max_iters, q.max_iters)
+    params = lm_params(dtype, xtol=xtol, ftol=ftol, gtol=gtol, lambda_init=lambda_init)
+    jax.block_until_ready(objective)
+    t1 = time.perf_counter()
+    res = _lm_jit(objective, T0, params, max_iters=iters, solver=solver)
+    res = jax.device_get(res)
+    t2 = time.perf_counter()
+    timings = {"prepare_s": t1 - t0, "solve_s": t2 - t1, "total_s": t2 - t0}
+    info = lm_info(res, objective, quality_label=q.label, timings=timings, backend="builtin")
+    return jnp.asarray(res.T, dtype), info
+
+
+def _term_records(objective: Objective, terms, n_valid, stats) -> list[dict]:
+    out = []
+    for k, r in enumerate(objective.residuals):
+        rec = {"type": type(r).__name__, "weight": float(np.asarray(r.weight)),
+               "cost": float(terms[k]), "n_valid": int(n_valid[k])}
+        rec.update({name: float(v) for name, v in stats[k].items()})
+        out.append(rec)
+    return out
+
+
+def _headline(records, key):
+    for rec in records:
+        if "overlap" in rec and key in rec:
+            return rec[key]
+    for rec in records:
+        if key in rec:
+            return rec[key]
+    return None
+
+
+def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings: dict,
+            backend: str, extra: dict | None = None) -> dict:
+    """Plain-Python ``info`` dict from a (host) :class:`LMResult` (see :func:`run_lm`)."""
+    n = int(res.n_iters)
+    records = _term_records(objective, res.terms, res.n_valid, res.stats)
+    reason = STOP_REASONS[int(res.reason)]
+    T = np.asarray(res.T)
+    info = {
+        "cost": float(res.cost),
+        "cost_history": np.asarray(res.cost_history)[: n + 1],
+        "n_iters": n,
+        "n_accepted": int(res.n_accepted),
+        "converged": bool(res.converged),
+        "stop_reason": reason,
+        "rmse": _headline(records, "rmse"),
+        "overlap": _headline(records, "overlap"),
+        "scale": float(np.cbrt(np.linalg.det(T[:3, :3]))),
+        "information": np.asarray(res.information),
+        "covariance": np.asarray(res.covariance) if bool(res.covariance_ok) else None,
+        "residuals": records,
+        "timings": timings,
+        "quality": quality_label,
+        "transform": objective.transform,
+        "backend": backend,
+        "damping": float(res.damping),
+    }
+    if extra:
+        info.update(extra)
+    return info

@@ -1,0 +1,431 @@
+"""Exact radius / k-nearest / box queries over a point set through a voxel-hash grid.
+
+:class:`SpatialIndex` (built by :func:`build_index`) is a pytree: its arrays are leaves and the
+hash-table size is static metadata, and every array shape depends only on the anchor count ``M``.
+So an index built inside ``jit`` (or passed into it) reuses one compiled program for every cloud
+padded to the same ``M`` (use ``mask`` for the padded rows).
+
+Every query returns what a brute-force scan returns; the grid only prunes which anchors are
+distance-tested (see :mod:`splatreg._grid` and :mod:`splatreg._knn` for how each answer is
+certified). Distances are Euclidean, computed as ``sqrt(sum((a - q)**2))`` in the promoted dtype
+of queries and anchors. Among anchors at exactly equal distance the returned order (and, for
+``knn``, which tied anchor fills the last slot) follows the internal bucket order rather than
+the anchor index; distances always match brute force.
+
+JAX-native entry points (pure, jit/vmap-able, index passed as an argument):
+:func:`knn_query` and :func:`nearest`. The methods of :class:`SpatialIndex` are the documented
+host-side API: they validate inputs and raise :class:`ValueError` naming the problem, and return
+``jax.Array`` results (indices int32).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg import _grid
+from splatreg._knn import knn_sorted_positions
+from splatreg.core.types import Gaussians, validate_points
+
+__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest"]
+
+_GRID_KEYS = ("sx", "sy", "sz", "perm", "start", "origin", "order_shift")
+_RADIUS_CHUNK = 4096  # queries per step of the looped :meth:`SpatialIndex.radius`
+
+
+@partial(jax.jit, static_argnames=("n_sb",))
+def _build(points, valid, cell, n_sb: int):
+    """One program per (M, dtype): ``cell`` NaN means auto."""
+    spacing, auto_cell = _grid.estimate_spacing(points, valid)
+    cell = jnp.where(jnp.isnan(cell), auto_cell, cell).astype(points.dtype)
+    return spacing, cell, _grid.build_grid(points, valid, cell, n_sb)
+
+
+def _check_cell(cell, dtype):
+    if cell is None:
+        return None
+    if isinstance(cell, (bool, np.bool_)):
+        raise ValueError(f"cell: expected a positive voxel edge, got {cell!r}")
+    if isinstance(cell, jax.core.Tracer):
+        if cell.shape != ():
+            raise ValueError(f"cell: expected a scalar, got shape {tuple(cell.shape)}")
+        return cell
+    try:
+        c = float(np.asarray(cell).reshape(()))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"cell: expected a positive scalar voxel edge, got {cell!r}") from e
+    if not (math.isfinite(c) and c > 0):
+        raise ValueError(f"cell: must be > 0 and finite, got {c!r}")
+    return jnp.asarray(c, dtype)
+
+
+def _check_mask(mask, m: int):
+    if mask is None:
+        return jnp.ones((m,), bool)
+    shape = tuple(np.shape(mask))
+    if shape != (m,):
+        raise ValueError(f"mask: expected shape ({m},) (one flag per point), got {shape}")
+    return jnp.asarray(mask).astype(bool)
+
+
+def _check_k(k) -> int:
+    ok = isinstance(k, (int, np.integer)) and not isinstance(k, (bool, np.bool_)) and k >= 1
+    if not ok:
+        raise ValueError(f"k: expected an integer >= 1, got {k!r}")
+    return int(k)
+
+
+def _check_queries(queries, full: bool):
+    if full:
+        q = validate_points(queries, "queries")
+    else:
+        q = queries
+        if getattr(q, "ndim", None) != 2 or q.shape[-1] != 3:
+            raise ValueError(f"queries: expected (Q, 3), got shape {tuple(np.shape(q))}")
+        if not jnp.issubdtype(q.dtype, jnp.floating):
+            raise ValueError(f"queries: expected a floating dtype, got {q.dtype}")
+    return jnp.asarray(q)
+
+
+class SpatialIndex:
+    """A voxel-hash grid over a point set supporting radius / knn / region queries.
+
+    Build once from a ``(M, 3)`` point array (or a :class:`~splatreg.core.types.Gaussians` via
+    :func:`build_index`), then query repeatedly. All queries return results IDENTICAL to a
+    brute-force scan: the grid only prunes which anchors are distance-tested, never the answer.
+
+    Args:
+      points: ``(M, 3)`` positions to index (the anchor means), ``M >= 1``, finite floats.
+      cell: voxel edge in the points' units. ``None`` auto-derives it from the median anchor
+        spacing ``s`` (nearest distinct neighbour, over 128 strided anchors) and the local
+        dimension: about 11 anchors within one cell of an anchor, i.e. ``4 s`` on a uniformly
+        sampled surface and ``2.5 s`` in a uniform volume (clamped to ``[s, 8 s]``). A radius up
+        to about 3 cells is served from at most 8 cells a side. Must be > 0.
+      mask: optional ``(M,)`` bool; ``False`` rows (padding) are never returned by any query
+        (``knn`` fills slots beyond the number of valid anchors with masked rows at distance
+        ``inf``, as :func:`splatreg.geometry._search.knn_brute` does).
+
+    Attributes: ``points``, ``mask``, ``cell`` (grid voxel edge), ``spacing`` (the median
+    spacing estimate; 0 when every point coincides). Difference from the PyTorch reference:
+    the index is an immutable pytree, so it can be passed into ``jit`` / ``vmap`` and the
+    solvers re-find correspondences inside a compiled loop with :func:`knn_query`.
+
+    Raises:
+      ValueError: malformed or empty ``points``, non-finite values, ``cell <= 0``, or a ``mask``
+        of the wrong shape.
+    """
+
+    def __init__(self, points, cell=None, *, mask=None):
+        pts = jnp.asarray(validate_points(points, "points", allow_empty=False))
+        c = _check_cell(cell, pts.dtype)
+        valid = _check_mask(mask, pts.shape[0])
+        n_sb = _grid.n_superblocks(pts.shape[0])
+        c = jnp.asarray(jnp.nan if c is None else c, pts.dtype)
+        spacing, cell_v, grid = _build(pts, valid, c, n_sb)
+        self._set(pts, valid, cell_v, spacing, grid, n_sb)
+
+    def _set(self, points, mask, cell, spacing, grid, n_sb):
+        self.points, self.mask, self.cell, self.spacing = points, mask, cell, spacing
+        self._grid_arrays = dict(grid)
+        self._n_sb = int(n_sb)
+
+    # ------------------------------------------------------------------ pytree
+
+    def _tree_flatten(self):
+        leaves = (self.points, self.mask, self.cell, self.spacing) + tuple(
+            self._grid_arrays[k] for k in _GRID_KEYS)
+        return leaves, (self._n_sb,)
+
+    @classmethod
+    def _tree_unflatten(cls, aux, leaves):
+        obj = object.__new__(cls)
+        obj._set(*leaves[:4], dict(zip(_GRID_KEYS, leaves[4:])), aux[0])
+        return obj
+
+    @property
+    def n(self) -> int:
+        """Number of indexed rows ``M`` (valid and masked)."""
+        return int(self.points.shape[0])
+
+    @property
+    def n_valid(self):
+        """Number of valid (unmasked) anchors, a scalar array."""
+        return self._grid_arrays["start"][-1]
+
+    def _grid(self) -> dict:
+        return dict(self._grid_arrays, cell=self.cell)
+
+    def __repr__(self) -> str:
+        return f"SpatialIndex(n={self.n}, dtype={self.points.dtype})"
+
+    # ------------------------------------------------------------------ knn
+
+    def knn(self, queries, k):
+        """The ``k`` nearest anchors to each query.
+
+        Returns ``(idx, dist)`` of shape ``(Q, k)`` (int32 indices into ``points``, Euclidean
+        distances), sorted nearest-first per query: EXACTLY the brute-force result (ties: see
+        the module docstring). ``k`` is clamped to the anchor count ``M``. Raises
+        :class:`ValueError` on malformed queries or ``k`` not an integer >= 1.
+        """
+        return knn_query(self, _check_queries(queries, True), _check_k(k))
+
+    def knn_batch(self, queries, k):
+        """Loop-free batch knn: the same ``(Q, k)`` ``(idx, dist)`` result as :meth:`knn`.
+
+        Both run the one compiled, fixed-shape query (:func:`knn_query`); there is no per-query
+        loop in either.
+        """
+        return self.knn(queries, k)
+
+    # ------------------------------------------------------------------ radius / region
+
+    def radius(self, queries, r):
+        """All anchors within distance ``r`` of each query, in flat ``(query, anchor)`` pairs.
+
+        Returns ``(pair_query_idx, pair_anchor_idx)``, two ``(P,)`` int32 arrays such that
+        ``points[pair_anchor_idx[j]]`` is within ``r`` of ``queries[pair_query_idx[j]]``, sorted
+        by query then anchor. EXACT: identical to a brute-force ``cdist <= r``. Queries are
+        processed in blocks of 4096 (bounded memory). Raises :class:`ValueError` on malformed
+        queries or ``r`` not a finite number >= 0.
+        """
+        q = _check_queries(queries, True)
+        r = _check_radius(r)
+        parts = [self._radius_pairs(q[i:i + _RADIUS_CHUNK], r, i)
+                 for i in range(0, q.shape[0], _RADIUS_CHUNK)]
+        return _cat_pairs(parts)
+
+    def radius_batch(self, queries, r):
+        """Loop-free batch radius query: identical pair set (and order) to :meth:`radius`.
+
+        Enumerates every query's candidate anchors in one vectorised pass and distance-tests
+        all ``(query, candidate)`` pairs at once.
+        """
+        q = _check_queries(queries, True)
+        return _cat_pairs([self._radius_pairs(q, _check_radius(r), 0)])
+
+    def _radius_pairs(self, q, r: float, offset: int):
+        n_real = q.shape[0]
+        if n_real == 0:
+            return np.zeros((0,), np.int64), np.zeros((0,), np.int64)
+        n_pad = max(64, 1 << (n_real - 1).bit_length())  # few compiled query shapes
+        q = jnp.concatenate([q, jnp.broadcast_to(q[-1:], (n_pad - n_real, 3))])
+        dt = jnp.result_type(q.dtype, self.points.dtype)
+        grow = _slack(np.asarray(q, np.float64), np.asarray(self._grid_arrays["origin"]),
+                      float(self.cell), np.finfo(dt).eps)
+        w = int(np.floor(2 * (r + grow) / float(self.cell))) + 3
+        w = next((v for v in (3, 5, _grid.SB) if w <= v), w)  # few static variants
+        if w <= _grid.SB:
+            seg_s, seg_l = _radius_ranges(self._grid(), q, jnp.asarray(r + grow, dt), w,
+                                          self._n_sb)
+            seg_l = jnp.where(jnp.arange(n_pad)[:, None] < n_real, seg_l, 0)
+            total = int(jnp.sum(seg_l))
+            if total == 0:
+                return np.zeros((0,), np.int64), np.zeros((0,), np.int64)
+            qi, pos, keep = _radius_expand(self._grid_arrays, q, seg_s, seg_l,
+                                           jnp.asarray(r, dt), _pow2(total))
+            keep = np.asarray(keep)
+            qi = np.asarray(qi)[keep]
+            ai = np.asarray(self._grid_arrays["perm"][pos])[keep]
+        else:
+            qi, ai = _radius_brute(self.points, self.mask, q, r)
+            keep = qi < n_real
+            qi, ai = qi[keep], ai[keep]
+        return qi.astype(np.int64) + offset, ai.astype(np.int64)
+
+    def region(self, lo, hi):
+        """Indices of every anchor inside the axis-aligned box ``[lo, hi]`` (inclusive).
+
+        ``lo`` / ``hi`` are length-3 (array or sequence). The box's covered cells are gathered
+        (boxes up to 8 cells a side; larger boxes scan every anchor) and the exact per-axis
+        bound test is applied: the EXACT set ``((points >= lo) & (points <= hi)).all(-1)``
+        returns, as sorted int32 indices. Raises :class:`ValueError` on malformed bounds.
+        """
+        lo_v, hi_v = _check_bound(lo, "lo"), _check_bound(hi, "hi")
+        dt = self.points.dtype
+        cellf = float(self.cell)
+        origin = np.asarray(self._grid_arrays["origin"], np.float64)
+        grow = _slack(np.stack([lo_v, hi_v]), origin, cellf, np.finfo(dt).eps)
+        a = np.floor((lo_v - grow - origin) / cellf)
+        b = np.floor((hi_v + grow - origin) / cellf)
+        lo_j, hi_j = jnp.asarray(lo_v, dt), jnp.asarray(hi_v, dt)
+        if np.all(b - a + 1 <= _grid.SB) and np.all(np.abs(np.stack([a, b])) < 2**27):
+            a_j, b_j = jnp.asarray(a[None], jnp.int32), jnp.asarray(b[None], jnp.int32)
+            seg_s, seg_l = _box_ranges(self._grid_arrays["start"], a_j, b_j, self._n_sb)
+            total = int(jnp.sum(seg_l))
+            if total == 0:
+                return jnp.zeros((0,), jnp.int32)
+            rows, inside = _region_expand(self._grid_arrays, self.points, seg_s, seg_l, lo_j,
+                                          hi_j, _pow2(total))
+        else:
+            rows, inside = jnp.arange(self.n), _in_box(self.points, self.mask, lo_j, hi_j)
+        return jnp.asarray(np.sort(np.asarray(rows)[np.asarray(inside)]), jnp.int32)
+
+
+jax.tree_util.register_pytree_node(
+    SpatialIndex, SpatialIndex._tree_flatten, SpatialIndex._tree_unflatten)
+
+
+def build_index(g, cell=None, mask=None) -> SpatialIndex:
+    """Build a :class:`SpatialIndex` over a splat's means (or a raw ``(M, 3)`` array).
+
+    Convenience constructor: accepts a :class:`~splatreg.core.types.Gaussians` (indexes its
+    means) or a point array directly. ``cell`` ``None`` auto-sizes from the median anchor
+    spacing (see :class:`SpatialIndex`). ``mask`` (``(M,)`` bool) marks padded rows that must
+    never be returned. Traceable: may be called inside ``jit``.
+    """
+    pts = g.means if isinstance(g, Gaussians) else g
+    return SpatialIndex(pts, cell, mask=mask)
+
+
+# --------------------------------------------------------------------------- functional
+
+
+@partial(jax.jit, static_argnames=("k",))
+def _knn_jit(index: SpatialIndex, queries, k: int):
+    dt = jnp.result_type(queries.dtype, index.points.dtype)
+    q = queries.astype(dt)
+    if q.shape[0] == 0:
+        return jnp.zeros((0, k), jnp.int32), jnp.zeros((0, k), dt), jnp.zeros((2,), jnp.int32)
+    pos, d2, stats = knn_sorted_positions(index._grid(), q, k, index._n_sb)
+    return index._grid_arrays["perm"][pos], jnp.sqrt(d2), stats
+
+
+def knn_query(index: SpatialIndex, queries, k: int):
+    """Exact ``k``-nearest anchors of ``queries``: ``(idx int32 (Q, k'), dist (Q, k'))``.
+
+    ``k' = min(k, M)``; rows sorted nearest-first; identical to brute force (ties: module
+    docstring). Pure and fixed-shape: usable inside ``jax.jit`` / ``lax.while_loop`` /
+    ``jax.vmap`` with the index passed as an argument (``k`` static). Shapes are checked here;
+    values are not (use :meth:`SpatialIndex.knn` for validated host calls).
+    """
+    if not isinstance(index, SpatialIndex):
+        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
+    idx, dist, _ = _knn_jit(index, _check_queries(queries, False), min(_check_k(k), index.n))
+    return idx, dist
+
+
+def nearest(index: SpatialIndex, queries):
+    """Nearest anchor of each query: ``(idx int32 (Q,), dist (Q,))`` -- :func:`knn_query`, k=1.
+
+    The ICP correspondence hot path (jit / vmap / while_loop-able, exact).
+    """
+    idx, dist = knn_query(index, queries, 1)
+    return idx[:, 0], dist[:, 0]
+
+
+# --------------------------------------------------------------------------- radius helpers
+
+
+def _check_radius(r) -> float:
+    try:
+        v = float(np.asarray(r).reshape(()))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"r: expected a finite radius >= 0, got {r!r}") from e
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"r: expected a finite radius >= 0, got {v!r}")
+    return v
+
+
+def _check_bound(x, name: str) -> np.ndarray:
+    try:
+        v = np.asarray(x, np.float64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: expected 3 finite coordinates, got {x!r}") from e
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: expected 3 finite coordinates, got {x!r}")
+    return v
+
+
+def _slack(q: np.ndarray, origin: np.ndarray, cell: float, eps: float) -> float:
+    """Rounding allowance so a box built in floating point covers the exact ball."""
+    return float(8 * eps * (np.abs(origin).max() + np.abs(q - origin).max() + cell))
+
+
+def _pow2(n: int) -> int:
+    """Static pair-buffer size for ``n`` pairs: a power of two >= max(n, 1024)."""
+    return 1 << max(10, math.ceil(math.log2(max(n, 1))))
+
+
+@partial(jax.jit, static_argnames=("w", "n_sb"))
+def _radius_ranges(g, q, r, w: int, n_sb: int):
+    dt = q.dtype
+    origin, inv = g["origin"].astype(dt), 1 / g["cell"].astype(dt)
+    a = _grid.cell_coords(q - r, origin, inv)
+    b = _grid.cell_coords(q + r, origin, inv)
+    seg_s, seg_l, _ = _grid.box_ranges(g["start"], a, b, w, n_sb)
+    return seg_s.reshape(q.shape[0], -1), seg_l.reshape(q.shape[0], -1)
+
+
+@partial(jax.jit, static_argnames=("n_sb",))
+def _box_ranges(start, a, b, n_sb: int):
+    seg_s, seg_l, _ = _grid.box_ranges(start, a, b, _grid.SB, n_sb)
+    return seg_s.reshape(a.shape[0], -1), seg_l.reshape(a.shape[0], -1)
+
+
+def _expand_pairs(seg_s, seg_l, p_pad: int):
+    """Flat (row, sorted position, valid) of the first ``p_pad`` pairs of all ranges."""
+    ns = seg_s.shape[1]
+    fs, fl = seg_s.reshape(-1), seg_l.reshape(-1)
+    cum = jnp.cumsum(fl)
+    t = jnp.arange(p_pad, dtype=jnp.int32)
+    gi = jnp.minimum(jnp.searchsorted(cum, t, side="right"), fl.shape[0] - 1).astype(jnp.int32)
+    valid = t < cum[-1]
+    pos = jnp.where(valid, fs[gi] + t - (cum[gi] - fl[gi]), 0)
+    return gi // ns, pos, valid
+
+
+@partial(jax.jit, static_argnames=("p_pad",))
+def _radius_expand(g, q, seg_s, seg_l, r, p_pad: int):
+    qi, pos, valid = _expand_pairs(seg_s, seg_l, p_pad)
+    dt = q.dtype
+    qq = q[qi]
+    d2 = ((g["sx"][pos].astype(dt) - qq[:, 0]) ** 2 + (g["sy"][pos].astype(dt) - qq[:, 1]) ** 2
+          + (g["sz"][pos].astype(dt) - qq[:, 2]) ** 2)
+    return qi, pos, valid & (jnp.sqrt(d2) <= r)
+
+
+@partial(jax.jit, static_argnames=("p_pad",))
+def _region_expand(g, points, seg_s, seg_l, lo, hi, p_pad: int):
+    _, pos, valid = _expand_pairs(seg_s, seg_l, p_pad)
+    rows = g["perm"][pos]
+    return rows, valid & jnp.all((points[rows] >= lo) & (points[rows] <= hi), -1)
+
+
+@jax.jit
+def _in_box(points, mask, lo, hi):
+    return mask & jnp.all((points >= lo) & (points <= hi), -1)
+
+
+@jax.jit
+def _within(q, points, mask, r):
+    dt = jnp.result_type(q.dtype, points.dtype)
+    d2 = ((q[:, None, 0].astype(dt) - points[None, :, 0]) ** 2
+          + (q[:, None, 1].astype(dt) - points[None, :, 1]) ** 2
+          + (q[:, None, 2].astype(dt) - points[None, :, 2]) ** 2)
+    return (jnp.sqrt(d2) <= r) & mask[None, :]
+
+
+def _radius_brute(points, mask, q, r: float):
+    """Chunked exact scan for radii wider than the grid serves (> ~3 cells)."""
+    rows = max(1, (1 << 22) // max(1, points.shape[0]))
+    rows = 1 << (rows.bit_length() - 1)  # one compiled chunk shape (plus the tail)
+    dt = jnp.result_type(q.dtype, points.dtype)
+    out_q, out_a = [], []
+    for i in range(0, q.shape[0], rows):
+        hit = np.asarray(_within(q[i:i + rows], points, mask, jnp.asarray(r, dt)))
+        qi, ai = np.nonzero(hit)
+        out_q.append(qi + i)
+        out_a.append(ai)
+    return np.concatenate(out_q), np.concatenate(out_a)
+
+
+def _cat_pairs(parts):
+    qi = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0,), np.int64)
+    ai = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0,), np.int64)
+    order = np.lexsort((ai, qi))
+    return jnp.asarray(qi[order], jnp.int32), jnp.asarray(ai[order], jnp.int32)

@@ -1,0 +1,286 @@
+"""The solve layer: builtin LM (known optima, robust kernels, stop reasons, covariance, jit ==
+eager, vmap == loop), the optimistix / jaxopt backends, and input errors."""
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from splatreg import synthetic
+from splatreg.core import lie
+from splatreg.residuals import ICP, Prior, Residual
+from splatreg.residuals.base import point_jacobian
+from splatreg.solvers import (
+    CONVERGED_REASONS, STOP_REASONS, Solver, UnsupportedBackendError, lm_params,
+    lm_solve, prepare_objective, run_lm, solve,
+)
+
+pose_error = synthetic.pose_error
+XI = np.array([0.3, -0.2, 0.25, 0.35, -0.3, 0.4])
+
+
+class Corr(Residual):
+    """Known correspondences ``T p_i - y_i`` (autodiff Jacobian)."""
+
+    p: Any = None
+    y: Any = None
+
+    def residual(self, T, target, source):
+        return lie.act(T, self.p) - self.y
+
+    def dim(self):
+        return 3
+
+
+class UphillJ(Corr):
+    """A deliberately wrong (negated) analytic Jacobian: every LM step goes uphill."""
+
+    def jacobian(self, T, target, source):
+        return -point_jacobian(T[:3, :3], jnp.asarray(self.p), 7)
+
+
+N = 100  # one Corr problem size throughout: tests share compiled programs
+
+
+def _problem(n=N, xi=XI, scale=1.0, seed=0):
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    T = np.array(lie.se3_exp(jnp.asarray(xi)))
+    T[:3, :3] *= scale
+    return p, np.asarray(lie.act(jnp.asarray(T), jnp.asarray(p))), T
+
+
+# --------------------------------------------------------------------------- known optima
+
+
+@pytest.mark.parametrize("transform, scale", [("se3", 1.0), ("sim3", 1.3)])
+def test_exact_correspondences_recover_the_transform(transform, scale):
+    p, y, T_gt = _problem(scale=scale)
+    T, info = run_lm([Corr(p=p, y=y)], None, None, transform=transform)
+    err = pose_error(T, T_gt)
+    assert err["rot_deg"] < 1e-7 and err["trans"] < 1e-9 and err["scale_err"] < 1e-9
+    assert info["converged"] and info["stop_reason"] in CONVERGED_REASONS
+    assert abs(info["scale"] - scale) < 1e-9
+    hist = info["cost_history"]
+    assert len(hist) == info["n_iters"] + 1 and np.all(np.diff(hist) <= 1e-12)
+    assert info["cost"] < 1e-16 and info["backend"] == "builtin"
+    for key in ("rmse", "overlap", "information", "covariance", "residuals", "timings",
+                "quality", "n_accepted", "damping"):
+        assert key in info
+    assert info["information"].shape == ((7, 7) if transform == "sim3" else (6, 6))
+
+
+@pytest.fixture(scope="module")
+def icp_pair():
+    """Target (1500 anchors), a source of 750 rows + 64 far padding rows, and the truth."""
+    g = synthetic.asymmetric_object(1500, seed=0)
+    T_gt = synthetic.make_transform_gt(synthetic.rotation_matrix([1, 2, 3], 10.0),
+                                       [0.05, -0.02, 0.03])
+    mask = np.r_[np.ones(750, bool), np.zeros(64, bool)]
+    return np.asarray(g.means), T_gt, mask
+
+
+def _source(points, T_gt):
+    src = np.asarray(lie.act(jnp.asarray(np.linalg.inv(T_gt), jnp.float32), points))
+    garbage = np.full((64, 3), 5.0, np.float32)  # far rows that would bias the fit if used
+    return np.concatenate([src, garbage])
+
+
+def test_icp_recovers_a_known_transform_and_ignores_padding(icp_pair):
+    tgt, T_gt, mask = icp_pair
+    src = _source(tgt[::2], T_gt)
+    for ptp in (False, True):
+        T, info = run_lm([ICP(point_to_plane=ptp)], tgt, src, source_mask=mask)
+        err = pose_error(np.asarray(T, np.float64), T_gt)
+        assert T.dtype == jnp.float32
+        assert err["rot_deg"] < 1e-3 and err["trans"] < 1e-4, (ptp, err, info["stop_reason"])
+        assert info["converged"] and info["rmse"] < 1e-4 and info["overlap"] == 1.0
+        assert info["residuals"][0]["n_valid"] == 750
+        assert info["covariance"] is not None
+
+
+# --------------------------------------------------------------------------- robust kernels
+
+
+def test_robust_kernels_reduce_outlier_influence():
+    p, y, T_gt = _problem(seed=1)
+    y = y.copy()
+    y[:20] += np.random.default_rng(2).normal(scale=3.0, size=(20, 3))  # 20 % gross outliers
+    errs = {}
+    for robust in (None, "huber", "cauchy"):
+        T, info = run_lm([Corr(p=p, y=y, robust=robust)], None, None)
+        errs[robust] = pose_error(T, T_gt)["rot_deg"]
+    assert errs[None] > 1.0
+    assert errs["huber"] < 0.3 * errs[None]
+    assert errs["cauchy"] < 0.05 * errs[None]
+
+
+# --------------------------------------------------------------------------- compiled core
+
+
+def _objective(seed=3):
+    p, y, T_gt = _problem(seed=seed)
+    obj, _ = prepare_objective([Corr(p=p, y=y)], None, None)
+    return obj, T_gt
+
+
+@pytest.mark.slow
+def test_jit_equals_eager():
+    obj, _ = _objective()
+    params = lm_params(jnp.float64)
+    jitted = eqx.filter_jit(lm_solve)(obj, jnp.eye(4), params, max_iters=20)
+    with jax.disable_jit():
+        eager = lm_solve(obj, jnp.eye(4), params, max_iters=20)
+    np.testing.assert_allclose(jitted.T, eager.T, atol=1e-12)
+    assert int(jitted.n_iters) == int(eager.n_iters) and int(jitted.reason) == int(eager.reason)
+
+
+def test_vmap_equals_loop():
+    obj, _ = _objective()
+    p, y = obj.residuals[0].p, obj.residuals[0].y
+    T0s = jnp.stack([lie.se3_exp(jnp.asarray(XI * k)) for k in (0.0, 0.5, 1.5)])
+    params = lm_params(jnp.float64)
+    batched = eqx.filter_vmap(lambda t: lm_solve(obj, t, params, max_iters=50))(T0s)
+    for k in range(3):
+        T, info = run_lm([Corr(p=p, y=y)], None, None, T0s[k])
+        np.testing.assert_allclose(batched.T[k], T, atol=1e-10)
+        assert int(batched.n_iters[k]) == info["n_iters"]
+        assert STOP_REASONS[int(batched.reason[k])] == info["stop_reason"]
+
+
+def test_stop_reasons():
+    p, y, T_gt = _problem(seed=4)
+    res = [Corr(p=p, y=y)]
+    _, info = run_lm(res, None, None, max_iters=1)
+    assert info["stop_reason"] == "max_iters" and info["n_iters"] == 1 and not info["converged"]
+    assert len(info["cost_history"]) == 2
+    T, info = run_lm(res, None, None, T_gt)  # already exact: zero gradient
+    assert info["stop_reason"] == "converged_gradient" and info["n_iters"] == 0
+    y_nan = y.copy()
+    y_nan[0, 0] = np.nan
+    T, info = run_lm([Corr(p=p, y=y_nan)], None, None)
+    assert info["stop_reason"] == "nonfinite" and not info["converged"]
+    np.testing.assert_array_equal(T, np.eye(4))
+    T, info = run_lm([UphillJ(p=p, y=y)], None, None, xtol=0.0)
+    assert info["stop_reason"] == "stalled" and info["n_accepted"] == 0
+    assert set(STOP_REASONS) >= CONVERGED_REASONS
+
+
+def test_covariance_none_when_singular_and_inverse_otherwise():
+    xs = np.linspace(-1, 1, 30)
+    plane = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    tgt = np.c_[plane, np.zeros(len(plane))]
+    src = tgt[::3] + np.array([0.01, 0.02, 0.05])
+    T, info = run_lm([ICP(point_to_plane=True)], tgt, src)
+    assert info["covariance"] is None  # in-plane translation and yaw are unconstrained
+    ev = np.linalg.eigvalsh(info["information"])
+    assert np.sum(ev > 1e-6 * ev[-1]) == 3
+    assert abs(float(T[2, 3]) + 0.05) < 1e-5  # the constrained offset is still solved
+    p, y, _ = _problem(seed=5)
+    _, info = run_lm([Corr(p=p, y=y)], None, None)
+    cov, H = info["covariance"], info["information"]
+    np.testing.assert_allclose(cov @ H, np.eye(6), atol=1e-8)
+    np.testing.assert_allclose(cov, cov.T, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- terms and pieces
+
+
+def test_prior_weights_breakdown_and_custom_solver():
+    p, y, T_gt = _problem(seed=6)
+    T_prior = lie.se3_exp(jnp.asarray(XI * 0.5))
+    strong = [Corr(p=p, y=y), Prior(T0=T_prior, sigmas=1e-4)]
+    T, info = run_lm(strong, None, None)
+    assert pose_error(T, T_prior)["rot_deg"] < 0.05
+    costs = [rec["cost"] for rec in info["residuals"]]
+    assert [rec["type"] for rec in info["residuals"]] == ["Corr", "Prior"]
+    assert abs(sum(costs) - info["cost"]) < 1e-9 * max(1.0, info["cost"])
+    off = [Corr(p=p, y=y), Prior(T0=T_prior, sigmas=1e-4, weight=0.0)]
+    T, info = run_lm(off, None, None)  # weights are traced: same program, prior switched off
+    assert pose_error(T, T_gt)["rot_deg"] < 1e-7
+
+    class Cholesky(Solver):
+        def solve(self, problem):
+            A = problem.H + jnp.diag(problem.damping * problem.D)
+            return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), problem.g)
+
+    T1, _ = run_lm([Corr(p=p, y=y)], None, None, solver=Cholesky())
+    T2, _ = run_lm([Corr(p=p, y=y)], None, None)  # the default DenseSolver
+    np.testing.assert_allclose(T1, T2, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- backends
+
+
+def test_backends_solve_the_same_tangent_problem():
+    p, y, T_gt = _problem(seed=7)
+    y = y + np.random.default_rng(8).normal(scale=0.05, size=y.shape)  # a non-zero optimum
+    out = {}
+    for be in ("builtin", "optimistix", "jaxopt"):
+        T, info = solve([Corr(p=p, y=y)], None, None, backend=be)
+        out[be] = np.asarray(T)
+        assert info["backend"] == be and info["converged"], (be, info["stop_reason"])
+        assert info["covariance"] is not None and len(info["cost_history"]) >= 2
+    for be in ("optimistix", "jaxopt"):
+        assert pose_error(out[be], out["builtin"])["rot_deg"] < 1e-6
+        assert pose_error(out[be], out["builtin"])["trans"] < 1e-7
+    assert info["cost"] > 1e-2 and pose_error(out["builtin"], T_gt)["rot_deg"] > 1e-3
+
+
+@pytest.mark.slow
+def test_backends_recover_the_builtin_icp_pose(icp_pair):
+    tgt, T_gt, mask = icp_pair
+    other = synthetic.asymmetric_object(750, seed=1)  # an independent sampling of the surface
+    src = _source(np.asarray(other.means), T_gt)
+    out = {}
+    for be in ("builtin", "optimistix", "jaxopt"):
+        T, info = solve([ICP()], tgt, src, backend=be, source_mask=mask, max_iters=100)
+        out[be] = np.asarray(T, np.float64)
+        assert info["backend"] == be and info["converged"], (be, info["stop_reason"])
+        assert info["rmse"] is not None and info["information"].shape == (6, 6)
+    for be in ("optimistix", "jaxopt"):
+        assert pose_error(out[be], out["builtin"])["rot_deg"] < 0.05
+        assert pose_error(out[be], out["builtin"])["trans"] < 1e-3
+    assert pose_error(out["builtin"], T_gt)["rot_deg"] < 2.0
+
+
+@pytest.mark.parametrize("name", ["pypose", "theseus", "PyPose"])
+def test_torch_backends_point_to_the_jax_engines(name):
+    with pytest.raises(UnsupportedBackendError, match="'builtin'.*'optimistix'.*'jaxopt'") as e:
+        solve([ICP()], np.zeros((4, 3)), np.zeros((4, 3)), backend=name)
+    assert isinstance(e.value, ImportError) and isinstance(e.value, ValueError)
+
+
+def test_gtsam_and_unknown_backends():
+    with pytest.raises(NotImplementedError, match="factor Jacobians"):
+        solve([ICP()], None, None, backend="gtsam")
+    with pytest.raises(ValueError, match="valid choices are 'builtin', 'optimistix', 'jaxopt'"):
+        solve([ICP()], None, None, backend="ceres")
+    with pytest.raises(ValueError, match="backend"):
+        solve([ICP()], None, None, backend=3)
+
+
+# --------------------------------------------------------------------------- input errors
+
+
+def test_bad_inputs_raise_before_solving():
+    pts = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
+    cases = [
+        (dict(residuals=[]), "empty"),
+        (dict(residuals=[ICP(), "icp"]), r"residuals\[1\]"),
+        (dict(residuals=None), "residuals"),
+        (dict(transform="se2"), "transform"),
+        (dict(T0=np.eye(3)), "T0"),
+        (dict(T0=np.full((4, 4), np.nan)), "T0"),
+        (dict(max_iters=-1), "max_iters"),
+        (dict(quality="bogus"), "quality"),
+        (dict(source_mask=np.ones(5, bool)), "source_mask"),
+        (dict(target=np.zeros((0, 3), np.float32)), "target points"),
+        (dict(source=np.zeros((20, 2), np.float32)), "source points"),
+    ]
+    for kw, match in cases:
+        args = dict(residuals=[ICP()], target=pts, source=pts)
+        args.update(kw)
+        with pytest.raises(ValueError, match=match):
+            run_lm(args.pop("residuals"), args.pop("target"), args.pop("source"), **args)
