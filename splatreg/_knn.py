@@ -199,8 +199,8 @@ def _passes(g, qs, k: int, p: dict, n_sb: int):
         ap, v, o = block_knn(g, qs[safe].reshape(-1, bsz, 3), u.reshape(-1, bsz),
                              p["w1"], p["c1"], k, n_sb)
         o = o.reshape(chunk) & live
-        r_pos = lax.dynamic_update_slice(r_pos, ap.reshape(chunk, k), (read, 0))
-        r_d2 = lax.dynamic_update_slice(r_d2, v.reshape(chunk, k), (read, 0))
+        r_pos = lax.dynamic_update_slice(r_pos, ap.reshape(chunk, k), (read, jnp.int32(0)))
+        r_d2 = lax.dynamic_update_slice(r_d2, v.reshape(chunk, k), (read, jnp.int32(0)))
         r_ok = lax.dynamic_update_slice(r_ok, o, (read,))
         bad = live & ~o & ~retry
         at = jnp.nonzero(bad, size=chunk, fill_value=chunk)[0]
