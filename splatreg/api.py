@@ -101,7 +101,18 @@ def _feature_init(init, tn, sn, transform):
         ) from e
     t0 = time.perf_counter()
     if init == "fast":
-        T, info = af.fast_init(tn, sn, transform=transform)
+        try:
+            T, info = af.fast_init(tn, sn, transform=transform)
+        except af.FeaturesUnavailable as e:  # documented fallback: "global", then identity
+            log.info("init='fast': features unavailable (%s); falling back to 'global'", e)
+            from splatreg.align import global_align
+
+            try:
+                T, info = global_align(tn, sn, transform=transform)
+                info = dict(info, fallback="global", fallback_reason=str(e))
+            except ValueError as e2:
+                log.info("init='fast': global fallback failed (%s); using identity", e2)
+                T, info = np.eye(4), {"fallback": "identity", "fallback_reason": f"{e}; {e2}"}
     elif init == "features":
         T, info = af.feature_align(tn, sn, transform=transform, mode="features")
     elif init == "robust":

@@ -1,0 +1,217 @@
+"""Feature-based init benchmark: splatreg "fast" / "features" / "robust" vs Open3D, same run.
+
+Grids (each source randomly rotated about its ground truth):
+
+* ``rotation``: the asymmetric synthetic object under uniformly drawn SO(3) rotations (SE(3)),
+  plus Sim(3) cells at scale 0.8 and 1.3;
+* ``partial``: the asymmetric object with 30 / 50 / 70 % of the source cropped away;
+* ``bunny``: Stanford bunny scan pairs (ground truth from bun.conf).
+
+Methods: ``fast`` (FPFH + batched RANSAC + keypoint polish, the seed), ``fast+LM``
+(``register(init="fast", residuals=[ICP(point_to_plane=True)])``: the seed polished by the LM on
+an explicit point-to-plane ICP residual, which is much cheaper than the default residual set),
+``features`` (the partial-overlap registrar; a flagged ambiguous result counts as "flagged",
+never as a success), ``robust`` (Open3D seed + overlap-aware refine) and Open3D's
+``registration_ransac_based_on_feature_matching`` + point-to-plane ICP (with_scaling on Sim(3)
+cells), on the same auto voxel.
+
+Success: rotation error < ``--deg`` (default 2) degrees and relative scale error < 1 %. Times
+are warm wall-clock medians (the first call of each method, which compiles, is reported apart as
+``first_s``). Run ``python bench/features_bench.py [--quick]``; writes
+``bench/results/features_bench.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from splatreg.align_features import FeaturesUnavailable, feature_align, robust_feature_align
+from splatreg.synthetic import make_pair, pose_error
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stanford_bunny"
+OUT = Path(__file__).resolve().parent / "results" / "features_bench.json"
+
+
+def _o3d_register(tgt, src, voxel, with_scale):
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+
+    def pcd(x):
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(x, np.float64)))
+
+    def describe(c):
+        d = c.voxel_down_sample(voxel)
+        d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        return d, reg.compute_fpfh_feature(
+            d, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+
+    ct, cs = pcd(tgt), pcd(src)
+    (dt, ft), (ds, fs) = describe(ct), describe(cs)
+    r = reg.registration_ransac_based_on_feature_matching(
+        ds, dt, fs, ft, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(with_scale), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    ct.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    est = (reg.TransformationEstimationPointToPoint(True) if with_scale
+           else reg.TransformationEstimationPointToPlane())
+    return np.asarray(reg.registration_icp(cs, ct, 1.5 * voxel, r.transformation, est)
+                      .transformation)
+
+
+def _means(g):
+    return np.asarray(g.means, np.float64)
+
+
+def _fast_lm(tgt, src, transform):
+    from splatreg.api import register
+    from splatreg.residuals.icp import ICP
+
+    res = register(tgt, src, init="fast", transform=transform,
+                   residuals=[ICP(point_to_plane=True)])
+    return np.asarray(res.T), {}
+
+
+METHODS = {
+    "fast": lambda t, s, tr: feature_align(t, s, mode="fast", transform=tr),
+    "fast+LM": _fast_lm,
+    "features": lambda t, s, tr: feature_align(t, s, mode="features", transform=tr),
+    "robust": lambda t, s, tr: robust_feature_align(t, s, transform=tr),
+}
+
+
+def _bunny_pairs(n_pairs, rng):
+    import open3d as o3d
+
+    conf = {}
+    for line in (DATA / "bun.conf").read_text().splitlines():
+        f = line.split()
+        if f and f[0] == "bmesh":
+            t, q = np.array(f[2:5], float), np.array(f[5:9], float)
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat(q).as_matrix().T
+            T[:3, 3] = t
+            conf[f[1]] = T
+    names = [("bun000.ply", "bun045.ply"), ("bun000.ply", "bun315.ply"),
+             ("bun045.ply", "bun090.ply"), ("bun270.ply", "bun315.ply")][:n_pairs]
+    for a, b in names:
+        pa = np.asarray(o3d.io.read_point_cloud(str(DATA / a)).points)
+        pb = np.asarray(o3d.io.read_point_cloud(str(DATA / b)).points)
+        T_gt = np.linalg.inv(conf[a]) @ conf[b]
+        R = Rotation.random(random_state=rng).as_matrix()
+        c = pb.mean(0)
+        T_rand = np.eye(4)
+        T_rand[:3, :3], T_rand[:3, 3] = R, c - R @ c
+        pb = pb @ R.T + T_rand[:3, 3]
+        yield f"{a[:-4]}<-{b[:-4]}", pa.astype(np.float32), pb.astype(np.float32), \
+            T_gt @ np.linalg.inv(T_rand), "se3"
+
+
+def _synthetic(grid, n, quick):
+    if grid == "rotation":
+        Rs = Rotation.random(5 if quick else 20, random_state=7).as_matrix()
+        for i, R in enumerate(Rs):
+            t, s, T = make_pair("asymmetric", n, rotation_deg=R, seed=i)
+            yield f"rot{i}", t, s, T, "se3"
+        for i, scale in enumerate((0.8, 1.3) * (1 if quick else 2)):
+            t, s, T = make_pair("asymmetric", n, rotation_deg=Rotation.random(random_state=100 + i)
+                                .as_matrix(), scale=scale, transform="sim3", seed=50 + i)
+            yield f"sim3_s{scale}_{i}", t, s, T, "sim3"
+    else:
+        for crop in (0.3, 0.5, 0.7):
+            for seed in range(1 if quick else 3):
+                t, s, T = make_pair("asymmetric", n, rotation_deg=Rotation.random(
+                    random_state=200 + seed).as_matrix(), crop=crop, seed=seed)
+                yield f"crop{crop}_s{seed}", t, s, T, "se3"
+
+
+def _run_cell(name, tgt, src, T_gt, transform, methods, deg, rows, first):
+    voxel = None
+    for m in methods:
+        t0 = time.perf_counter()
+        status, info = "ok", {}
+        try:
+            if m == "open3d":
+                T = _o3d_register(_means(tgt) if hasattr(tgt, "means") else tgt,
+                                  _means(src) if hasattr(src, "means") else src,
+                                  voxel, transform == "sim3")
+            else:
+                T, info = METHODS[m](tgt, src, transform)
+                if m == "fast":
+                    voxel = info["feature"]["voxel"]
+        except FeaturesUnavailable as e:
+            T, status = np.eye(4), f"unavailable: {e}"
+        except Exception as e:  # a peer or the LM failing on a cell is a failed cell, reported
+            T, status = np.eye(4), f"error: {type(e).__name__}: {e}"
+        dt = time.perf_counter() - t0
+        e = pose_error(T, T_gt)
+        ok = e["rot_deg"] < deg and e["scale_err"] < 0.01
+        flagged = bool(info.get("ambiguous", False))
+        rows.append(dict(cell=name, method=m, transform=transform, time_s=dt,
+                         success=bool(ok and not flagged), flagged=flagged,
+                         wrong_unflagged=bool(not ok and not flagged), status=status, **e))
+        first.setdefault(m, dt)
+
+
+def _summary(rows, first):
+    out = {}
+    for (grid, m) in sorted({(r["grid"], r["method"]) for r in rows}):
+        rs = [r for r in rows if r["grid"] == grid and r["method"] == m]
+        warm = [r["time_s"] for r in rs[1:]] or [rs[0]["time_s"]]
+        out[f"{grid}/{m}"] = dict(
+            n=len(rs), success=sum(r["success"] for r in rs),
+            flagged=sum(r["flagged"] for r in rs),
+            wrong_unflagged=sum(r["wrong_unflagged"] for r in rs),
+            median_rot_deg=statistics.median(r["rot_deg"] for r in rs),
+            median_time_s=statistics.median(warm), first_s=first.get(m))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small grids, 8k-point clouds")
+    ap.add_argument("--n", type=int, default=None, help="points per synthetic cloud (20000)")
+    ap.add_argument("--deg", type=float, default=2.0, help="success threshold in degrees")
+    ap.add_argument("--no-lm", action="store_true", help="skip the fast+LM column")
+    args = ap.parse_args()
+    n = args.n or (8000 if args.quick else 20000)
+    methods = ["fast", "fast+LM", "features", "robust", "open3d"]
+    if args.no_lm:
+        methods.remove("fast+LM")
+    rows, first = [], {}
+    rng = np.random.default_rng(0)
+    grids = [("rotation", _synthetic("rotation", n, args.quick)),
+             ("partial", _synthetic("partial", n, args.quick))]
+    if (DATA / "bun.conf").exists():
+        grids.append(("bunny", _bunny_pairs(2 if args.quick else 4, rng)))
+    for grid, cells in grids:
+        for name, tgt, src, T_gt, tr in cells:
+            start = len(rows)
+            _run_cell(name, tgt, src, T_gt, tr, methods, args.deg, rows, first)
+            for r in rows[start:]:
+                r["grid"] = grid
+            print(f"{grid:8s} {name:22s} " + "  ".join(
+                f"{r['method']}:{r['rot_deg']:.2f}deg/{r['time_s']:.2f}s"
+                + ("(amb)" if r["flagged"] else "") for r in rows[start:]), flush=True)
+    summ = _summary(rows, first)
+    print("\n| grid / method | success | flagged | wrong unflagged | median err (deg) | "
+          "warm median (s) | first call (s) |\n|---|---|---|---|---|---|---|")
+    for k, s in summ.items():
+        print(f"| {k} | {s['success']}/{s['n']} | {s['flagged']} | {s['wrong_unflagged']} | "
+              f"{s['median_rot_deg']:.3f} | {s['median_time_s']:.3f} | {s['first_s']:.2f} |")
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(dict(config=dict(n=n, quick=args.quick, deg=args.deg),
+                                   summary=summ, rows=rows), indent=1))
+    print(f"\nwrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()

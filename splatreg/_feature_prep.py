@@ -1,0 +1,221 @@
+"""Inputs, frames and keypoints of the feature registrars (private to
+:mod:`splatreg.align_features`, whose module docstring describes the pipeline).
+
+Host-side shell code: validated clouds, the normalised frames, auto-sized voxel keypoints padded
+to a few bucket sizes (one compiled program per bucket), their normals, FPFH descriptors and
+spatial indices.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg._feature_refine import Cloud
+from splatreg.core.types import Frame, Gaussians, validate_points
+from splatreg.geometry.fpfh import fpfh_features, radius_neighbours
+from splatreg.geometry.normals import estimate_anchor_normals
+
+_FPFH_RADIUS, _FPFH_MAX_NN, _NORMAL_KNN = 5.0, 100, 12  # in voxels / neighbours
+_MIN_KEYPOINTS = 16
+_FILL, _MAX_BUCKET = 0.88, 1536  # default keypoints: this fraction of a bucket, at most this
+_FAR = 1.0e4  # padded keypoints sit this far out: never anyone's neighbour
+
+
+class FeaturesUnavailable(RuntimeError):
+    """Descriptors could not be computed or matched (too few keypoints, degenerate geometry, no
+    RANSAC consensus). ``register(init="fast")`` catches it and falls back to ``"global"``.
+    ``stats`` holds the keypoint / correspondence counts reached before giving up."""
+
+    def __init__(self, message: str, stats: dict | None = None):
+        super().__init__(message)
+        self.stats = dict(stats or {})
+
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _as_points(x, name: str) -> np.ndarray:
+    """Gaussians (means) / Frame (point_cloud) / array / torch tensor -> validated host array."""
+    if isinstance(x, Gaussians):
+        x = x.means
+    elif isinstance(x, Frame):
+        if x.point_cloud is None:
+            raise ValueError(f"{name}: a Frame needs a point_cloud for feature registration")
+        x = x.point_cloud
+    elif hasattr(x, "detach") and hasattr(x, "cpu"):
+        x = x.detach().cpu().numpy()
+    pts = np.asarray(validate_points(x, name, allow_empty=False))
+    if pts.shape[0] < 3:
+        raise ValueError(f"{name}: need at least 3 points, got {pts.shape[0]}")
+    return pts
+
+
+class _Frames(NamedTuple):
+    """``x_n = (x - c) / L`` for each cloud; the prior scale is ``Lt / Ls``."""
+
+    ct: np.ndarray
+    Lt: float
+    cs: np.ndarray
+    Ls: float
+
+
+def _frames(pt, ps, transform) -> _Frames:
+    def rms(p, c):
+        return float(np.sqrt(np.mean(np.sum((p - c) ** 2, -1))))
+
+    ct, cs = pt.astype(np.float64).mean(0), ps.astype(np.float64).mean(0)
+    Lt, Ls = rms(pt, ct), rms(ps, cs)
+    for name, L in (("target", Lt), ("source", Ls)):
+        if not L > 0:
+            raise FeaturesUnavailable(f"{name}: degenerate cloud (all points coincide)")
+    return _Frames(ct, Lt, cs, Ls if transform == "sim3" else Lt)
+
+
+def _denormalise(R, t, s, fr: _Frames) -> np.ndarray:
+    """Pose between the normalised clouds -> ``(4, 4)`` float64 between the inputs."""
+    A = float(s) * fr.Lt / fr.Ls * np.asarray(R, np.float64)
+    T = np.eye(4)
+    T[:3, :3] = A
+    T[:3, 3] = fr.ct + fr.Lt * np.asarray(t, np.float64) - A @ fr.cs
+    return T
+
+
+# --------------------------------------------------------------------------- keypoints
+
+
+def voxel_downsample(points, voxel: float) -> np.ndarray:
+    """Centroid of the points in every occupied voxel (grid anchored at the origin), sorted by
+    voxel key; float64 NumPy ``(K, 3)``."""
+    p = np.asarray(points, np.float64)
+    if not voxel > 0:
+        raise ValueError(f"voxel: expected > 0, got {voxel!r}")
+    keys = np.floor(p / voxel).astype(np.int64)
+    keys -= keys.min(0, initial=0)
+    ext = keys.max(0, initial=0) + 1
+    flat = (keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2]
+    _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.stack([np.bincount(inv, weights=p[:, k], minlength=cnt.size) for k in range(3)], 1)
+    return out / cnt[:, None]
+
+
+def _auto_voxel(points: np.ndarray, n_keypoints: int) -> float:
+    """Voxel giving about ``n_keypoints`` keypoints (surfaces: count ~ 1 / voxel^2)."""
+    v = 0.05 * float(np.sqrt(np.mean(np.sum((points - points.mean(0)) ** 2, -1))))
+    for _ in range(8):
+        m = voxel_downsample(points, v).shape[0]
+        if abs(m / n_keypoints - 1.0) < 0.03:
+            break
+        v *= math.sqrt(m / n_keypoints)
+    return v
+
+
+def _default_keypoints(n_points: int) -> int:
+    """About four points per keypoint voxel, at most ~1350 keypoints, and ~12 % below a bucket
+    size (:func:`_bucket`) so that sampling jitter does not spill into the next bucket."""
+    ladder = [b for k in range(8, 12) for b in (1 << k, 3 << (k - 1))]
+    fits = [b for b in ladder if _FILL * b <= n_points / 4 and b <= _MAX_BUCKET]
+    return max(_MIN_KEYPOINTS, int(_FILL * (max(fits) if fits else 1 << 8)))
+
+
+def _bucket(m: int) -> int:
+    """Padded sizes ``2^k`` or ``1.5 x 2^k`` (>= 256): few distinct shapes, few compiles."""
+    p = 1 << max(8, (int(m) - 1).bit_length())
+    return p * 3 // 4 if m <= p * 3 // 4 else p
+
+
+def _padding_offsets(k: int) -> np.ndarray:
+    """``k != 1`` offsets, ``_FAR`` apart and summing to zero: padded keypoints placed there
+    are nobody's neighbour and leave the centroid (which orients the normals) unchanged."""
+    if k == 0:
+        return np.zeros((0, 3))
+    ex, ey, ez = np.eye(3)
+    head = [_FAR * ey, _FAR * ez, -_FAR * (ey + ez)] if k % 2 else []
+    pairs = [sgn * _FAR * (i + 2) * ex for i in range((k - len(head)) // 2) for sgn in (1, -1)]
+    return np.array(head + pairs)
+
+
+def _fpfh_padded(cloud: Cloud, m: int, voxel: float):
+    """FPFH of the ``m`` real keypoints of a padded cloud (radius ``5 voxel``, <= 100
+    neighbours), zero rows for the padding. Every query runs on the padded shapes, so one
+    compiled search serves every cloud of a bucket."""
+    idx, mask = radius_neighbours(cloud.points, _FPFH_RADIUS * voxel, max_nn=_FPFH_MAX_NN,
+                                  index=cloud.index)
+    mask[m:] = False
+    return fpfh_features(cloud.points, cloud.normals, jnp.asarray(idx), jnp.asarray(mask))
+
+
+class _Keys(NamedTuple):
+    cloud: Cloud  # padded keypoints, normals, mask, index
+    feats: jax.Array  # (B, 33)
+    m: int  # real keypoints
+
+
+def _voxel_keypoints(points_n: np.ndarray, voxel: float) -> np.ndarray:
+    kp = voxel_downsample(points_n, voxel)
+    if kp.shape[0] < _MIN_KEYPOINTS:
+        raise FeaturesUnavailable(f"only {kp.shape[0]} keypoints at voxel {voxel:.3g} (need "
+                                  f"{_MIN_KEYPOINTS}); the cloud is too small or too sparse")
+    return kp
+
+
+def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = True) -> _Keys:
+    """Normals and (with ``describe``) FPFH of keypoints ``kp``, padded to ``b`` rows
+    (``feats`` is ``None`` without ``describe``)."""
+    from splatreg.spatial_index import build_index
+
+    m = kp.shape[0]
+    pad = np.concatenate([kp, kp.mean(0) + _padding_offsets(b - m)]).astype(dtype)
+    normals = jnp.asarray(estimate_anchor_normals(pad, knn=_NORMAL_KNN), dtype)
+    valid = jnp.asarray(np.arange(b) < m)
+    # then the padded rows move onto a real keypoint: masked everywhere (never a neighbour,
+    # never a match) and cheap as queries
+    pts = jnp.asarray(np.concatenate([kp, np.repeat(kp[:1], b - m, 0)]).astype(dtype))
+    # The FPFH radius search goes through the index; a cell of radius / 3 keeps that query on
+    # the index's exact chunked scan (O(M^2), cheap at keypoint counts): its grid-served path
+    # returned wrong pairs on padded keypoint clouds when this was written.
+    cloud = Cloud(pts, normals, valid, build_index(pts, cell=_FPFH_RADIUS * voxel / 3.0,
+                                                   mask=valid))
+    return _Keys(cloud, _fpfh_padded(cloud, m, voxel) if describe else None, m)
+
+
+class _Prepared(NamedTuple):
+    fr: _Frames
+    voxel: float  # normalised units
+    tn: np.ndarray  # normalised clouds (input dtype)
+    sn: np.ndarray
+    kt: _Keys
+    ks: _Keys
+
+
+def _prepare(target, source, transform, voxel, n_keypoints, describe: bool = True) -> _Prepared:
+    """Points, frames, voxel (normalised units) and keypoints of both clouds."""
+    pt, ps = _as_points(target, "target"), _as_points(source, "source")
+    dtype = np.result_type(pt.dtype, ps.dtype)
+    if n_keypoints is None:
+        n_keypoints = _default_keypoints(len(pt))
+    if int(n_keypoints) < _MIN_KEYPOINTS:
+        raise ValueError(f"n_keypoints: expected >= {_MIN_KEYPOINTS}, got {n_keypoints!r}")
+    fr = _frames(pt, ps, transform)
+    tn = ((pt - fr.ct) / fr.Lt).astype(dtype)
+    sn = ((ps - fr.cs) / fr.Ls).astype(dtype)
+    if voxel is None:
+        v = _auto_voxel(tn, int(n_keypoints))
+    elif not float(voxel) > 0:
+        raise ValueError(f"voxel: expected > 0 (target units) or None, got {voxel!r}")
+    else:
+        v = float(voxel) / fr.Lt
+    kt, ks = _voxel_keypoints(tn, v), _voxel_keypoints(sn, v)
+    # both clouds share one padded size, so every kernel compiles once per bucket
+    b = _bucket(max(len(kt), len(ks)))
+    if 1 in (b - len(kt), b - len(ks)):  # a single padding row cannot keep the centroid
+        b = _bucket(b + 1)
+    return _Prepared(fr, v, tn, sn, _keypoints(kt, b, v, dtype, describe),
+                     _keypoints(ks, b, v, dtype, describe))
+
+

@@ -1,0 +1,229 @@
+"""FPFH descriptors (Fast Point Feature Histograms, Rusu et al., ICRA 2009) as JAX kernels.
+
+A point's descriptor is a 33-bin histogram (three 11-bin sub-histograms) of the Darboux-frame
+angles between its normal and those of its radius neighbours:
+
+1. **Pair feature** (:func:`pair_features`) of points ``(p1, n1)``, ``(p2, n2)``,
+   ``d = p2 - p1``: the *source* of the pair is the point whose normal makes the smaller angle
+   with the connecting line (``|n1 . d| >= |n2 . d|`` keeps ``p1``, otherwise the roles swap and
+   ``d`` flips). With ``u = n_src``, ``v = (d x u) / |d x u|``, ``w = u x v``::
+
+       f1 = atan2(w . n_tgt, u . n_tgt)  in [-pi, pi]     (binned over 2 pi)
+       f2 = v . n_tgt                    in [-1, 1]
+       f3 = u . d / |d|                  in [-1, 1]
+
+   A degenerate pair (``d`` parallel to ``u``) gives ``f = (0, 0, 0)``.
+2. **SPFH** (:func:`spfh_histograms`): each neighbour adds ``100 / n_neighbours`` to one bin of
+   each sub-histogram (``floor(11 (f1 + pi) / 2 pi)``, ``floor(11 (f + 1) / 2)``, clamped to
+   ``[0, 10]``), so every sub-histogram of a point with neighbours sums to 100.
+3. **FPFH** (:func:`fpfh_features`): the neighbours' SPFHs weighted by ``1 / |p_k - p|^2``, each
+   sub-histogram of that sum rescaled to 100, plus the point's own SPFH (each sub-histogram of a
+   descriptor with neighbours sums to 200).
+
+This is the histogram Open3D's ``compute_fpfh_feature`` returns on the same points, normals and
+neighbourhoods (``tests/test_fpfh.py`` compares them bin by bin). One documented difference:
+*coincident* neighbours (distance exactly 0) are left out of a point's neighbourhood here, while
+Open3D drops whichever neighbour its search lists first and bins any other coincident one as
+the degenerate ``(0, 0, 0)`` feature. The two agree whenever no two points coincide.
+
+The kernels work on a padded neighbour table ``(M, K)`` with a mask (fixed shapes, so jit and
+vmap apply; padded slots and masked rows never contribute). :func:`radius_neighbours` builds
+that table on the host through :class:`splatreg.spatial_index.SpatialIndex` (exact radius
+search, optionally capped to the ``max_nn`` nearest, Open3D's "hybrid" search), and
+:func:`compute_fpfh` is the validating shell over both.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from splatreg.core.types import Gaussians, validate_points
+from splatreg.geometry._search import map_chunks
+
+__all__ = [
+    "FPFH_DIM", "pair_features", "spfh_histograms", "fpfh_features", "radius_neighbours",
+    "compute_fpfh",
+]
+
+FPFH_DIM = 33
+_BINS = 11
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+def pair_features(p1, n1, p2, n2):
+    """Darboux-frame pair feature ``(..., 3) = (f1, f2, f3)`` of ``(p1, n1)`` and ``(p2, n2)``.
+
+    Pure and broadcasting over leading axes; see the module docstring for the definition and the
+    source/target choice. Coincident points and degenerate frames give zeros.
+    """
+    d = p2 - p1
+    dist = jnp.linalg.norm(d, axis=-1, keepdims=True)
+    safe = jnp.where(dist > 0, dist, 1.0)
+    dn = d / safe
+    a1 = jnp.sum(n1 * d, -1, keepdims=True) / safe
+    a2 = jnp.sum(n2 * d, -1, keepdims=True) / safe
+    # Compared through arccos, so near-ties (|a1| ~ |a2|, e.g. pairs on a sphere) resolve as in
+    # Open3D (acos can map two close cosines to one angle; then p1 stays the source).
+    swap = jnp.arccos(jnp.minimum(jnp.abs(a1), 1.0)) > jnp.arccos(jnp.minimum(jnp.abs(a2), 1.0))
+    u = jnp.where(swap, n2, n1)
+    nt = jnp.where(swap, n1, n2)
+    dn = jnp.where(swap, -dn, dn)
+    f3 = jnp.where(swap, -a2, a1)[..., 0]
+    v = jnp.cross(dn, u)
+    vn = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    ok = (vn[..., 0] > 0) & (dist[..., 0] > 0)
+    v = v / jnp.where(vn > 0, vn, 1.0)
+    w = jnp.cross(u, v)
+    f1 = jnp.arctan2(jnp.sum(w * nt, -1), jnp.sum(u * nt, -1))
+    f2 = jnp.sum(v * nt, -1)
+    f = jnp.stack([f1, f2, f3], -1)
+    return jnp.where(ok[..., None], f, 0.0)
+
+
+def _bins(f):
+    """``(..., 3)`` pair features -> ``(..., 3)`` int32 bin indices in ``[0, 10]``."""
+    lo = jnp.asarray([-math.pi, -1.0, -1.0], f.dtype)
+    width = jnp.asarray([2.0 * math.pi, 2.0, 2.0], f.dtype)
+    b = jnp.floor(_BINS * (f - lo) / width).astype(jnp.int32)
+    return jnp.clip(b, 0, _BINS - 1)
+
+
+def _valid_neighbours(points, nbr_idx, nbr_mask):
+    """Neighbour mask with self-references and coincident neighbours removed."""
+    rows = jnp.arange(points.shape[0], dtype=nbr_idx.dtype)[:, None]
+    d2 = jnp.sum((points[nbr_idx] - points[:, None, :]) ** 2, -1)
+    return nbr_mask & (nbr_idx != rows) & (d2 > 0), d2
+
+
+@jax.jit
+def spfh_histograms(points, normals, nbr_idx, nbr_mask):
+    """Simplified point feature histograms ``(M, 33)`` (step 2 of the module docstring).
+
+    Args:
+      points, normals: ``(M, 3)`` positions and unit normals (same dtype).
+      nbr_idx: ``(M, K)`` integer neighbour indices into ``points``.
+      nbr_mask: ``(M, K)`` bool, ``True`` for real neighbours (padding ``False``). Self-references
+        and coincident points are ignored whatever the mask says.
+
+    Returns ``(M, 33)`` in the points' dtype; a point without neighbours gets zeros.
+    """
+    valid, _ = _valid_neighbours(points, nbr_idx, nbr_mask)
+    f = pair_features(points[:, None, :], normals[:, None, :], points[nbr_idx], normals[nbr_idx])
+    count = jnp.sum(valid, -1)
+    incr = jnp.where(count > 0, 100.0 / jnp.maximum(count, 1), 0.0).astype(points.dtype)
+    w = jnp.where(valid, incr[:, None], 0.0)  # (M, K)
+    onehot = jax.nn.one_hot(_bins(f), _BINS, dtype=points.dtype)  # (M, K, 3, 11)
+    return jnp.einsum("mk,mkab->mab", w, onehot).reshape(points.shape[0], FPFH_DIM)
+
+
+@jax.jit
+def fpfh_features(points, normals, nbr_idx, nbr_mask):
+    """FPFH descriptors ``(M, 33)`` from a padded neighbour table (jit / vmap-able kernel).
+
+    Same arguments as :func:`spfh_histograms`. Each row is its SPFH plus the ``1 / d^2``-weighted
+    neighbour SPFHs with every sub-histogram of that weighted sum rescaled to 100; rows without
+    neighbours are zero. dtype follows ``points``.
+    """
+    spfh = spfh_histograms(points, normals, nbr_idx, nbr_mask)
+    valid, d2 = _valid_neighbours(points, nbr_idx, nbr_mask)
+    w = jnp.where(valid, 1.0 / jnp.where(valid, d2, 1.0), 0.0)
+
+    def block(xs):
+        wi, idx = xs
+        acc = jnp.einsum("mk,mkj->mj", wi, spfh[idx]).reshape(-1, 3, _BINS)
+        tot = jnp.sum(acc, -1, keepdims=True)
+        return (acc * jnp.where(tot > 0, 100.0 / jnp.where(tot > 0, tot, 1.0), 0.0)).reshape(
+            -1, FPFH_DIM)
+
+    return spfh + map_chunks(block, (w, nbr_idx), 1024)
+
+
+# --------------------------------------------------------------------------- shell
+
+
+def radius_neighbours(points, radius: float, *, max_nn: int | None = None, index=None,
+                      pad_to: int = 8):
+    """Padded radius-neighbour table of every point among ``points`` (host-side shell).
+
+    Args:
+      points: ``(M, 3)`` float array.
+      radius: search radius (``|p_j - p_i| <= radius``, the point itself excluded).
+      max_nn: keep only the ``max_nn`` nearest within the radius (Open3D's hybrid search);
+        ``None`` keeps all (a pure radius search).
+      index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over ``points``
+        (padded rows masked there are never neighbours). ``None`` builds one whose cell is
+        ``radius / 3``, which serves the query by the index's exact chunked scan.
+      pad_to: the table width ``K`` is rounded up to a multiple of this (fewer compiles).
+
+    Returns ``(idx, mask)``: ``(M, K)`` int32 neighbour indices (nearest first, padding points
+    at the row itself) and the ``(M, K)`` bool mask of real entries, both NumPy.
+    """
+    from splatreg.spatial_index import build_index
+
+    pts = np.asarray(points)
+    m = pts.shape[0]
+    if not radius > 0:
+        raise ValueError(f"radius: expected > 0, got {radius!r}")
+    if index is None:
+        index = build_index(jnp.asarray(pts), cell=float(radius) / 3.0)
+    qi, ai = (np.asarray(a, np.int64) for a in index.radius(jnp.asarray(pts), float(radius)))
+    if qi.size and (qi.max() >= m or ai.max() >= m or qi.min() < 0 or ai.min() < 0):
+        raise RuntimeError("radius_neighbours: the spatial index returned out-of-range pairs")
+    keep = qi != ai
+    qi, ai = qi[keep], ai[keep]
+    p64 = pts.astype(np.float64)
+    d2 = np.sum((p64[qi] - p64[ai]) ** 2, -1)
+    # pairs come sorted by (query, anchor); one stable float key then orders each query's
+    # neighbours by distance (a fraction in [0, 1/2)), ties keeping the lower anchor first
+    order = np.argsort(qi + d2 / (2.0 * max(float(d2.max(initial=0.0)), 1e-300)), kind="stable")
+    qi, ai = qi[order], ai[order]
+    counts = np.bincount(qi, minlength=m)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(qi.size) - start[qi]
+    if max_nn is not None:
+        sel = rank < int(max_nn)
+        qi, ai, rank = qi[sel], ai[sel], rank[sel]
+        counts = np.minimum(counts, int(max_nn))
+    k = max(int(pad_to), -(-int(counts.max(initial=0)) // int(pad_to)) * int(pad_to))
+    idx = np.tile(np.arange(m, dtype=np.int32)[:, None], (1, k))
+    mask = np.zeros((m, k), bool)
+    idx[qi, rank] = ai
+    mask[qi, rank] = True
+    return idx, mask
+
+
+def compute_fpfh(points, normals, *, radius: float, max_nn: int | None = 100, index=None):
+    """33-dimensional FPFH descriptors of ``points`` with their ``normals`` (validating shell).
+
+    Args:
+      points: ``(M, 3)`` float array or a :class:`~splatreg.core.types.Gaussians` (its means).
+      normals: ``(M, 3)`` unit normals (e.g. from
+        :func:`splatreg.geometry.normals.estimate_anchor_normals`); their signs matter, so they
+        should be consistently oriented.
+      radius: neighbourhood radius, in the points' units (about 5 keypoint spacings is usual).
+      max_nn: cap on the neighbours used per point (the nearest ones); ``None`` for a pure radius
+        search. Open3D's ``KDTreeSearchParamHybrid(radius, max_nn)`` is the same neighbourhood.
+      index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over ``points``.
+
+    Returns ``(M, 33)`` descriptors (``jax.Array``, dtype of ``points``); see the module docstring.
+
+    Raises:
+      ValueError: malformed points or normals, mismatched lengths, or ``radius <= 0``.
+    """
+    pts = points.means if isinstance(points, Gaussians) else points
+    pts = validate_points(pts, "points", allow_empty=False)
+    nrm = validate_points(normals, "normals", allow_empty=False)
+    if nrm.shape[0] != pts.shape[0]:
+        raise ValueError(f"normals: expected {pts.shape[0]} rows (one per point), got "
+                         f"{nrm.shape[0]}")
+    if max_nn is not None and int(max_nn) < 1:
+        raise ValueError(f"max_nn: expected a positive integer or None, got {max_nn!r}")
+    pts = jnp.asarray(pts)
+    idx, mask = radius_neighbours(pts, float(radius), max_nn=max_nn, index=index)
+    return fpfh_features(pts, jnp.asarray(nrm, pts.dtype), jnp.asarray(idx), jnp.asarray(mask))

@@ -1,0 +1,246 @@
+"""Feature correspondences and RANSAC as vmapped hypothesis scoring (pure JAX kernels).
+
+* :func:`match_features` — mutual nearest neighbours in descriptor space with Lowe's ratio test,
+  computed in row blocks (``lax.map``) so memory stays ``O(chunk x M)``.
+* :func:`ransac_hypotheses` — the whole RANSAC in one compiled call, no Python loop per
+  hypothesis:
+
+  1. *Draw* ``n_draw`` minimal samples (3 correspondences each) from one PRNG key, uniformly
+     among the valid correspondences.
+  2. *Prefilter* (:func:`edge_consistent`): a rigid map keeps the three pairwise edge lengths
+     (``|l_src - l_tgt| <= edge_tol * max(l_src, l_tgt)``), a similarity scales all three by one
+     factor (the ratios ``l_tgt / l_src`` agree within ``edge_tol`` and lie in ``scale_range``);
+     every edge must also be at least ``min_edge`` long (no near-collinear / duplicate samples).
+     The first ``n_hypotheses`` samples that pass are kept (static shapes: if fewer pass, the
+     rest are scored ``-inf``).
+  3. *Solve* Kabsch / Umeyama (:func:`splatreg.align.kabsch_umeyama`) for every kept sample at
+     once (broadcast over the hypothesis axis).
+  4. *Score* every hypothesis against every valid correspondence in one batched call
+     (:func:`score_hypotheses`, the truncated-quadratic MSAC score
+     ``sum_c max(0, 1 - |s R p_c + t - q_c|^2 / eps^2)``, blocked over hypotheses).
+  5. *Refit* the best one on its inliers (``refit_iters`` weighted Umeyama steps).
+
+  Deterministic for a given key (same inputs, same key -> bit-identical outputs).
+* :func:`distinct_best` — the ``n`` best hypotheses pairwise more than a rotation gap apart,
+  the runner-up set the pipelines use to tell an ambiguous pose from a determined one.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from splatreg.align import kabsch_umeyama  # a pure kernel (jit / vmap-able)
+from splatreg.geometry._search import map_chunks
+
+__all__ = [
+    "match_features", "edge_consistent", "score_hypotheses", "ransac_hypotheses",
+    "distinct_best", "rotation_angle_cos",
+]
+
+
+# --------------------------------------------------------------------------- correspondences
+
+
+def _nn2(a, b, b_mask, chunk: int):
+    """For every row of ``a``: the two nearest rows of ``b`` (indices, squared distances)."""
+    b2 = jnp.sum(b * b, -1)
+
+    def block(xs):
+        (x,) = xs
+        d2 = jnp.sum(x * x, -1)[:, None] + b2[None, :] - 2.0 * x @ b.T
+        d2 = jnp.where(b_mask[None, :], jnp.maximum(d2, 0.0), jnp.inf)
+        neg, idx = lax.top_k(-d2, 2)
+        return idx.astype(jnp.int32), -neg
+
+    return map_chunks(block, (a,), chunk)
+
+
+@partial(jax.jit, static_argnames=("chunk",))
+def match_features(feat_src, feat_tgt, src_mask=None, tgt_mask=None, ratio=0.9, *,
+                   chunk: int = 1024):
+    """Mutual-nearest-neighbour descriptor matches with a ratio test (jit-able kernel).
+
+    Args:
+      feat_src: ``(Ms, D)`` source descriptors; ``feat_tgt``: ``(Mt, D)`` target descriptors
+        (``Mt >= 2``).
+      src_mask, tgt_mask: optional ``(Ms,)`` / ``(Mt,)`` bool validity (padding ``False``);
+        masked rows are never matched and never returned as a match.
+      ratio: Lowe's ratio test on distances, ``d_1 / d_2 < ratio`` (traced; 1 disables it).
+      chunk: rows per block (static); memory is ``O(chunk x max(Ms, Mt))``.
+
+    Returns ``(tgt_idx, valid, lowe)``: ``(Ms,)`` int32 nearest target row of every source row,
+    ``(Ms,)`` bool ``mutual & ratio-test & masks``, and the ``(Ms,)`` distance ratio
+    ``d_1 / d_2`` (0 where both are 0).
+    """
+    ms, mt = feat_src.shape[0], feat_tgt.shape[0]
+    sm = jnp.ones(ms, bool) if src_mask is None else jnp.asarray(src_mask, bool)
+    tm = jnp.ones(mt, bool) if tgt_mask is None else jnp.asarray(tgt_mask, bool)
+    idx_st, d_st = _nn2(feat_src, feat_tgt, tm, chunk)
+    idx_ts, _ = _nn2(feat_tgt, feat_src, sm, chunk)
+    j = idx_st[:, 0]
+    mutual = idx_ts[j, 0] == jnp.arange(ms, dtype=jnp.int32)
+    d1, d2 = jnp.sqrt(d_st[:, 0]), jnp.sqrt(d_st[:, 1])
+    lowe = jnp.where(d2 > 0, d1 / jnp.where(d2 > 0, d2, 1.0), 0.0)
+    valid = sm & tm[j] & mutual & (lowe < ratio)
+    return j, valid, lowe
+
+
+# --------------------------------------------------------------------------- RANSAC pieces
+
+
+def _edges(X):
+    """``(..., 3, 3)`` triangles -> ``(..., 3)`` edge lengths (01, 12, 20)."""
+    return jnp.linalg.norm(X - jnp.roll(X, -1, axis=-2), axis=-1)
+
+
+def edge_consistent(P3, Q3, *, with_scale: bool, edge_tol, min_edge, scale_range=(0.0, jnp.inf)):
+    """Pairwise edge-length prefilter of minimal samples (step 2 of the module docstring).
+
+    ``P3``, ``Q3``: ``(..., 3, 3)`` source / target triangles. Returns ``(...)`` bool.
+    """
+    lp, lq = _edges(P3), _edges(Q3)
+    long_enough = jnp.all(jnp.minimum(lp, lq) >= min_edge, -1)
+    if with_scale:
+        r = lq / jnp.where(lp > 0, lp, 1.0)
+        rmin, rmax = jnp.min(r, -1), jnp.max(r, -1)
+        ok = (rmin >= (1.0 - edge_tol) * rmax) & (rmin >= scale_range[0]) & (rmax <= scale_range[1])
+    else:
+        ok = jnp.all(jnp.abs(lp - lq) <= edge_tol * jnp.maximum(lp, lq), -1)
+    return long_enough & ok
+
+
+def score_hypotheses(R, t, s, P, Q, w, eps, *, block: int = 256):
+    """MSAC scores and inlier counts of hypotheses over correspondences (batched kernel).
+
+    Args:
+      R ``(H, 3, 3)``, t ``(H, 3)``, s ``(H,)``: hypotheses ``x -> s R x + t``.
+      P, Q: ``(C, 3)`` corresponding source / target points; ``w``: ``(C,)`` weights (0 for
+        padding / invalid correspondences).
+      eps: inlier distance (target units).
+      block: hypotheses per block (static); memory is ``O(block x C)``.
+
+    Returns ``(score (H,), inliers (H,))``: ``sum_c w_c max(0, 1 - d_c^2 / eps^2)`` and
+    ``sum_c w_c [d_c < eps]``.
+
+    The squared residuals come from one ``(H, 15) @ (15, C)`` product, expanding
+    ``|s R p + t - q|^2 = s^2|p|^2 + |t|^2 + |q|^2 - 2 t.q + 2 s (R^T t).p - 2 s vec(R).vec(q p^T)``
+    (clamped at 0); callers keep coordinates O(1) (the pipelines work in RMS-normalised frames)
+    so the expansion loses nothing that matters at the inlier scale.
+    """
+    n = R.shape[0]
+    blk = min(int(block), n)
+    pad = (-n) % blk
+    feat = jnp.concatenate([(Q[:, :, None] * P[:, None, :]).reshape(-1, 9), P, Q], -1).T
+    p2, q2 = jnp.sum(P * P, -1), jnp.sum(Q * Q, -1)
+    e2 = eps * eps
+
+    def padded(a):
+        return jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)]) if pad else a
+
+    def one(xs):
+        Rb, tb, sb = xs
+        coef = jnp.concatenate([-2.0 * sb[:, None] * Rb.reshape(-1, 9),
+                                2.0 * sb[:, None] * jnp.einsum("hji,hj->hi", Rb, tb),
+                                -2.0 * tb], -1)
+        d2 = (coef @ feat + (sb * sb)[:, None] * p2[None, :] + jnp.sum(tb * tb, -1)[:, None]
+              + q2[None, :])
+        d2 = jnp.maximum(d2, 0.0)
+        return (jnp.sum(w * jnp.maximum(0.0, 1.0 - d2 / e2), -1), jnp.sum(w * (d2 < e2), -1))
+
+    xs = tuple(padded(a).reshape((-1, blk) + a.shape[1:]) for a in (R, t, s))
+    score, inl = lax.map(one, xs)
+    return score.reshape(-1)[:n], inl.reshape(-1)[:n]
+
+
+def rotation_angle_cos(Ra, Rb):
+    """Cosine of the angle of ``Ra^T Rb`` (broadcasting ``(..., 3, 3)``)."""
+    return (jnp.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
+
+
+def distinct_best(R, t, score, n: int, cos_gap, trans_gap=jnp.inf):
+    """Indices of the ``n`` highest-``score`` hypotheses, greedily pairwise distinct.
+
+    A pick removes every hypothesis within the rotation gap (``cos angle > cos_gap``) AND
+    within ``trans_gap`` in translation of it. When fewer distinct hypotheses exist, the
+    remaining picks repeat the best one and ``distinct`` is ``False`` for them.
+    Returns ``(idx (n,), distinct (n,))``.
+    """
+
+    def pick(alive, _):
+        any_alive = jnp.any(alive)
+        i = jnp.argmax(jnp.where(alive, score, -jnp.inf))
+        i = jnp.where(any_alive, i, jnp.argmax(score))
+        near = (rotation_angle_cos(R, R[i]) > cos_gap) & (
+            jnp.linalg.norm(t - t[i], axis=-1) <= trans_gap)
+        return alive & ~near, (i, any_alive)
+
+    alive0 = jnp.isfinite(score)
+    return lax.scan(pick, alive0, None, length=int(n))[1]
+
+
+def _refit(R, t, s, P, Q, w, eps, iters: int, with_scale: bool):
+    """Weighted Umeyama re-fits of one hypothesis on its inliers (``d < eps``)."""
+
+    def step(_, pose):
+        R, t, s = pose
+        d2 = jnp.sum((s * P @ R.T + t - Q) ** 2, -1)
+        wi = w * (d2 < eps * eps)
+        R2, t2, s2 = kabsch_umeyama(P, Q, wi, with_scale=with_scale)
+        ok = jnp.sum(wi) >= 3
+        return (jnp.where(ok, R2, R), jnp.where(ok, t2, t), jnp.where(ok, s2, s))
+
+    return lax.fori_loop(0, iters, step, (R, t, s))
+
+
+@partial(jax.jit, static_argnames=("n_draw", "n_hypotheses", "with_scale", "refit_iters",
+                                   "max_corr", "block"))
+def ransac_hypotheses(key, P, Q, valid, eps, edge_tol=0.1, min_edge=0.0,
+                      scale_range=(0.0, jnp.inf), *, n_draw: int = 16384,
+                      n_hypotheses: int = 4096, with_scale: bool = False,
+                      refit_iters: int = 3, max_corr: int | None = None, block: int = 256):
+    """RANSAC over correspondences ``P[c] <-> Q[c]`` as one batched call (module docstring).
+
+    Args:
+      key: a JAX PRNG key (the only source of randomness).
+      P, Q: ``(C, 3)`` source / target points of the candidate correspondences.
+      valid: ``(C,)`` bool; invalid rows are never sampled and never score.
+      eps: inlier distance in target units (traced).
+      edge_tol, min_edge, scale_range: the prefilter (:func:`edge_consistent`; traced).
+      n_draw, n_hypotheses: samples drawn / hypotheses solved and scored (static).
+      with_scale: Umeyama similarity (Sim(3)) instead of Kabsch (SE(3)).
+      refit_iters: inlier re-fits of the winner.
+      max_corr: the valid correspondences are compacted to the first ``max_corr`` rows
+        (static; ``None`` keeps all ``C``). Scoring costs ``O(n_hypotheses x max_corr)``, so a
+        caller that knows the valid count passes a bound just above it; valid rows beyond it
+        are dropped.
+      block: hypotheses per scoring block (static).
+
+    Returns a dict of arrays: ``R (H, 3, 3)``, ``t (H, 3)``, ``s (H,)``, ``score (H,)``
+    (``-inf`` for samples that failed the prefilter), ``inliers (H,)``, ``n_pass`` (samples that
+    passed, of ``n_draw``), ``best`` (argmax score) and the refitted winner ``R_best``,
+    ``t_best``, ``s_best`` with its ``score_best`` / ``inliers_best``.
+    """
+    dtype = P.dtype
+    valid = jnp.asarray(valid, bool)
+    order = jnp.argsort(~valid, stable=True)[:max_corr]
+    P, Q, valid = P[order], Q[order], valid[order]  # valid rows first
+    n_valid = jnp.sum(valid)
+    u = jax.random.uniform(key, (n_draw, 3), dtype)
+    samp = jnp.clip(jnp.floor(u * n_valid).astype(jnp.int32), 0, jnp.maximum(n_valid - 1, 0))
+    P3, Q3 = P[samp], Q[samp]
+    ok = edge_consistent(P3, Q3, with_scale=with_scale, edge_tol=edge_tol, min_edge=min_edge,
+                         scale_range=scale_range) & (n_valid >= 3)
+    keep = jnp.argsort(~ok, stable=True)[:n_hypotheses]
+    R, t, s = kabsch_umeyama(P3[keep], Q3[keep], with_scale=with_scale)
+    w = valid.astype(dtype)
+    score, inl = score_hypotheses(R, t, s, P, Q, w, eps, block=block)
+    score = jnp.where(ok[keep], score, -jnp.inf)
+    best = jnp.argmax(score)
+    Rb, tb, sb = _refit(R[best], t[best], s[best], P, Q, w, eps, refit_iters, with_scale)
+    sc_b, in_b = score_hypotheses(Rb[None], tb[None], sb[None], P, Q, w, eps, block=1)
+    return dict(R=R, t=t, s=s, score=score, inliers=inl, n_pass=jnp.sum(ok), best=best,
+                R_best=Rb, t_best=tb, s_best=sb, score_best=sc_b[0], inliers_best=in_b[0])

@@ -1,0 +1,206 @@
+"""Feature registrars: the fast seed, the partial-overlap registrar, robust / learned paths."""
+import logging
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from splatreg.align_features import (
+    FeaturesUnavailable, fast_init, feature_align, learned_feature_align, robust_feature_align,
+    voxel_downsample,
+)
+from splatreg.core.types import Frame
+from splatreg.synthetic import make_pair, pose_error, random_rotation
+
+N = 3000  # points per synthetic cloud (~675 keypoints: one compiled bucket for every test)
+
+
+def _err(T, T_gt):
+    return pose_error(np.asarray(T), T_gt)
+
+
+def test_fast_gate_20_uniform_rotations():
+    """init="fast": >= 19 of 20 uniformly drawn SO(3) rotations within 1 degree (the seed with
+    its keypoint ICP polish; the LM only tightens it, see the slow test through register)."""
+    Rs = Rotation.random(20, random_state=11).as_matrix()
+    errs = []
+    for i, R in enumerate(Rs):
+        tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=R, seed=i)
+        try:
+            T, info = feature_align(tgt, src, mode="fast", seed=0)
+            errs.append(_err(T, T_gt)["rot_deg"])
+        except FeaturesUnavailable:
+            errs.append(np.inf)
+    errs = np.array(errs)
+    assert np.sum(errs < 1.0) >= 19, errs
+    assert info["feature"]["inliers"] >= 8 and info["path"] == "fast"
+
+
+@pytest.mark.parametrize("scale", [0.8, 1.3])
+def test_fast_recovers_sim3_scale(scale):
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(5), scale=scale,
+                               transform="sim3", seed=3)
+    T, info = fast_init(tgt, src, transform="sim3")
+    e = _err(T, T_gt)
+    assert e["rot_deg"] < 1.0 and e["scale_err"] < 0.01
+    assert abs(info["feature"]["scale_prior"] / scale - 1.0) < 0.05
+    assert abs(info["scale"] / scale - 1.0) < 0.01
+
+
+@pytest.fixture(scope="module")
+def crops():
+    out = {}
+    for crop in (0.3, 0.5, 0.7):
+        for seed in (0, 1):
+            tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(seed + 40),
+                                       crop=crop, seed=seed)
+            T, info = feature_align(tgt, src, mode="features", seed=0)
+            out[crop, seed] = (tgt, src, T_gt, T, info)
+    return out
+
+
+def test_features_partial_overlap_gate(crops):
+    """Crop 30 / 50 / 70 % of the source: within 2 degrees, or flagged ambiguous; never wrong
+    and unflagged."""
+    wrong_unflagged, good = [], 0
+    for key, (_, _, T_gt, T, info) in crops.items():
+        e = _err(T, T_gt)["rot_deg"]
+        good += e < 2.0
+        if e >= 2.0 and not info["ambiguous"]:
+            wrong_unflagged.append((key, e))
+        assert 0.0 <= info["confidence"] <= 1.0
+        assert {"n_keypoints", "n_correspondences", "inliers", "fitness"} <= set(info["feature"])
+    assert not wrong_unflagged
+    assert good >= 4  # the registrar does register, not just flag
+
+
+def test_features_same_input_and_seed_is_bit_identical(crops):
+    tgt, src, _, T, info = crops[0.5, 0]
+    T2, info2 = feature_align(tgt, src, mode="features", seed=0)
+    np.testing.assert_array_equal(T, T2)
+    assert info["score"] == info2["score"] and info["ambiguous"] == info2["ambiguous"]
+
+
+def test_symmetric_object_is_flagged_ambiguous():
+    tgt, src, T_gt = make_pair("symmetric_plain", N, rotation_deg=random_rotation(7), seed=2)
+    T, info = feature_align(tgt, src, mode="features", seed=0)
+    assert info["ambiguous"] is True
+    assert info["confidence"] < 0.2
+    assert "sweep" in info["path"]  # the geometric sweep joined to probe the other basins
+
+
+def test_fast_raises_features_unavailable_on_a_tiny_cloud():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(10, 3)).astype(np.float32)
+    with pytest.raises(FeaturesUnavailable, match="keypoints"):
+        feature_align(pts, pts, mode="fast")
+    assert issubclass(FeaturesUnavailable, RuntimeError)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(mode="slow"), "mode"),
+    (dict(transform="affine"), "transform"),
+    (dict(voxel=-1.0), "voxel"),
+    (dict(sweep="sometimes"), "sweep"),
+    (dict(ambiguity_ratio=0.5), "ambiguity_ratio"),
+    (dict(n_keypoints=3), "n_keypoints"),
+])
+def test_bad_options_raise_value_error(kwargs, match):
+    pts = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match=match):
+        feature_align(pts, pts, **kwargs)
+
+
+def test_bad_points_raise_value_error():
+    good = np.zeros((100, 3), np.float32)
+    with pytest.raises(ValueError, match="target"):
+        feature_align(np.full((100, 3), np.nan, np.float32), good)
+    with pytest.raises(ValueError, match="source"):
+        feature_align(good, np.zeros((100, 2), np.float32))
+    with pytest.raises(ValueError, match="point_cloud"):
+        feature_align(good, Frame())
+
+
+def test_voxel_downsample_is_the_per_voxel_centroid():
+    rng = np.random.default_rng(1)
+    p = rng.uniform(-1, 1, size=(2000, 3))
+    out = voxel_downsample(p, 0.25)
+    keys = np.floor(p / 0.25).astype(int)
+    uniq = {tuple(k) for k in keys}
+    assert len(out) == len(uniq)
+    k0 = keys[0]
+    sel = np.all(keys == k0, axis=1)
+    assert np.min(np.linalg.norm(out - p[sel].mean(0), axis=1)) < 1e-12
+
+
+def test_robust_registers_and_diagnoses():
+    pytest.importorskip("open3d")
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(9), crop=0.3,
+                               seed=4)
+    T, info = robust_feature_align(tgt, src)
+    assert _err(T, T_gt)["rot_deg"] < 2.0 or info["ambiguous"]
+    assert info["path"].startswith("robust") and "open3d_fitness" in info["feature"]
+
+
+def test_robust_without_open3d_raises_import_error_naming_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "open3d", None)
+    pts = np.zeros((100, 3), np.float32)
+    with pytest.raises(ImportError, match=r"splatreg\[open3d\]"):
+        robust_feature_align(pts, pts)
+
+
+def test_learned_falls_back_to_robust_then_identity(monkeypatch, caplog):
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(12), seed=5)
+    monkeypatch.setitem(sys.modules, "open3d", None)
+    with caplog.at_level(logging.INFO, logger="splatreg"):
+        T, info = learned_feature_align(tgt, src)
+    assert info["path"] == "identity" and info["ambiguous"] and info["confidence"] == 0.0
+    np.testing.assert_array_equal(T, np.eye(4))
+    assert "GeoTransformer" in info["learned_note"] and "open3d" in info["learned_note"]
+    assert any("falling back" in r.getMessage() for r in caplog.records)
+
+
+def test_learned_uses_a_plugged_correspondence_model():
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(13), seed=6)
+    calls = []
+
+    def oracle(target_points, source_points):
+        """A 'learned' model that happens to know the truth (in the normalised frames it sees,
+        the true map is a rotation plus a shift, so nearest neighbours under it are matches)."""
+        from scipy.spatial import cKDTree
+
+        calls.append((target_points.shape, source_points.shape))
+        R = T_gt[:3, :3]
+        moved = (source_points - source_points.mean(0)) @ R.T + target_points.mean(0)
+        d, j = cKDTree(target_points).query(moved)
+        keep = np.flatnonzero(d < np.quantile(d, 0.5))
+        return keep, j[keep], np.ones(keep.size)
+
+    T, info = learned_feature_align(tgt, src, model=oracle)
+    assert calls and info["path"].startswith("learned")
+    assert _err(T, T_gt)["rot_deg"] < 1.0
+
+
+def test_learned_rejects_malformed_model_output():
+    tgt, src, _ = make_pair("asymmetric", N, rotation_deg=30.0, seed=7)
+    with pytest.raises(ValueError, match="tgt_idx"):
+        learned_feature_align(tgt, src, model=lambda t, s: (np.arange(5), np.arange(5) + 10**7,
+                                                            np.ones(5)))
+    with pytest.raises(ValueError, match="weights"):
+        learned_feature_align(tgt, src, model=lambda t, s: (np.arange(5), np.arange(5),
+                                                            -np.ones(5)))
+
+
+@pytest.mark.slow
+def test_fast_gate_through_register_lm():
+    """The gate as the issue states it: register(init="fast") + the LM, 19 of 20 within 1 deg."""
+    from splatreg.api import register
+
+    Rs = Rotation.random(20, random_state=11).as_matrix()
+    ok = 0
+    for i, R in enumerate(Rs):
+        tgt, src, T_gt = make_pair("asymmetric", 20000, rotation_deg=R, seed=i)
+        res = register(tgt, src, init="fast")
+        ok += _err(res.T, T_gt)["rot_deg"] < 1.0
+    assert ok >= 19
