@@ -1,0 +1,25 @@
+"""JAX-native API: pure kernels a user can call inside their own ``jit``, ``vmap`` or ``grad``.
+
+Everything here is a re-export of a kernel-layer function (no validation beyond shapes, no
+torch conversion, no Python-side state).
+"""
+
+from splatreg.render.api import render, render_gaussians  # noqa: F401
+from splatreg.render.projection import project_gaussians, splat_colors  # noqa: F401
+from splatreg.align import kabsch_umeyama, super_fibonacci_quaternions  # noqa: F401
+from splatreg.sh import eval_sh, rotate_sh, sh_basis, sh_rotation_matrix  # noqa: F401
+from splatreg.transform import transform_arrays  # noqa: F401
+from splatreg.geometry.gaussian_sdf import sdf_field, sdf_field_trunc  # noqa: F401
+from splatreg.geometry.normals import orient_away_from, pca_normals  # noqa: F401
+from splatreg.solvers.base import evaluate  # noqa: F401
+from splatreg.solvers.lm import lm_params, lm_solve  # noqa: F401
+from splatreg.solvers.backends import whitened_residuals  # noqa: F401
+from splatreg.spatial_index import knn_query, nearest  # noqa: F401
+from splatreg.batch import lm_solve_batch, stack_objectives  # noqa: F401
+from splatreg.batch import lm_solve_batch as register_batch  # noqa: F401  (pure batched solve)
+from splatreg.diffreg import register_fn as register  # noqa: F401  (implicit-gradient solve)
+from splatreg.pose_graph import edge_jacobians, edge_residuals, solve_pose_graph  # noqa: F401
+from splatreg.geometry.fpfh import fpfh_features, pair_features, spfh_histograms  # noqa: F401
+from splatreg.ransac import (  # noqa: F401  (correspondences + vmapped hypothesis scoring)
+    distinct_best, edge_consistent, match_features, ransac_hypotheses, score_hypotheses,
+)
