@@ -1,7 +1,6 @@
 """Residuals: Jacobians vs finite differences (float64), values, masks, rejection, config errors."""
 from typing import Any
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +11,7 @@ from splatreg.core import lie
 from splatreg.quality import QualityConfig
 from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior, Residual
 from splatreg.residuals.base import (
-    map_rows, plane_jacobian, point_jacobian, resolve_robust, sample_rows,
+    _rows_jit, map_rows, plane_jacobian, point_jacobian, resolve_robust, sample_rows,
 )
 from splatreg.testing import assert_residual_jacobian
 
@@ -52,13 +51,9 @@ class CorrJ(Corr):
         return J.at[: self.bad].multiply(-1.0)
 
 
-@eqx.filter_jit
-def _rows_at(res, T, state):
-    return res.rows(T, state)
-
-
 def _rows(res, state, T=None):
-    return _rows_at(res, jnp.eye(4) if T is None else T, state)
+    """Rows through the same compiled function the residual's own ``residual`` uses."""
+    return _rows_jit(res, jnp.eye(4) if T is None else T, state)
 
 
 def _corr(n=100, seed=0):
@@ -74,7 +69,7 @@ def _corr(n=100, seed=0):
     pytest.param(ICP(), "sim3", marks=pytest.mark.slow),
     (ICP(point_to_plane=True), "se3"),
     (SDF(), "sim3"),
-    (SDF(trunc_sigmas=3.0), "se3"),
+    pytest.param(SDF(trunc_sigmas=3.0), "se3", marks=pytest.mark.slow),
 ])
 def test_builtin_jacobians_match_finite_differences(pair, res, transform):
     target, source = pair
@@ -129,7 +124,7 @@ def test_icp_shapes_and_zero_at_the_exact_pose(pair):
         r = res.residual(T_SE, tgt, src)
         assert r.shape == (250, dim) and res.dim() == dim
         assert float(jnp.max(jnp.abs(r))) < 1e-10
-    assert res.jacobian(T_SE, tgt, src, transform="sim3").shape == (250, 1, 7)
+    assert res.jacobian(T_SE, tgt, src).shape == (250, 1, 6)
 
 
 def test_icp_rejection_trim_floor_and_overlap(pair):

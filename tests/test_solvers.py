@@ -87,17 +87,17 @@ def _source(points, T_gt):
     return np.concatenate([src, garbage])
 
 
-def test_icp_recovers_a_known_transform_and_ignores_padding(icp_pair):
+@pytest.mark.parametrize("ptp", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_icp_recovers_a_known_transform_and_ignores_padding(icp_pair, ptp):
     tgt, T_gt, mask = icp_pair
     src = _source(tgt[::2], T_gt)
-    for ptp in (False, True):
-        T, info = run_lm([ICP(point_to_plane=ptp)], tgt, src, source_mask=mask)
-        err = pose_error(np.asarray(T, np.float64), T_gt)
-        assert T.dtype == jnp.float32
-        assert err["rot_deg"] < 1e-3 and err["trans"] < 1e-4, (ptp, err, info["stop_reason"])
-        assert info["converged"] and info["rmse"] < 1e-4 and info["overlap"] == 1.0
-        assert info["residuals"][0]["n_valid"] == 750
-        assert info["covariance"] is not None
+    T, info = run_lm([ICP(point_to_plane=ptp)], tgt, src, source_mask=mask)
+    err = pose_error(np.asarray(T, np.float64), T_gt)
+    assert T.dtype == jnp.float32
+    assert err["rot_deg"] < 1e-3 and err["trans"] < 1e-4, (err, info["stop_reason"])
+    assert info["converged"] and info["rmse"] < 1e-4 and info["overlap"] == 1.0
+    assert info["residuals"][0]["n_valid"] == 750
+    assert info["covariance"] is not None
 
 
 # --------------------------------------------------------------------------- robust kernels

@@ -26,9 +26,10 @@ Each iteration (the four visible steps of ICP, inside the loop):
 The trial pose's linearisation is reused as the next iterate's when accepted, so one iteration
 costs one correspondence search and one assembly.
 
-Stopping (``info["stop_reason"]``): ``"converged_step"`` (scaled step norm ``<= xtol``, accepted
-or not -- a step that small no longer moves the pose; the translation part is divided by the
-source's RMS radius), ``"converged_cost"`` (an accepted step
+Stopping (``info["stop_reason"]``): ``"converged_step"`` (an accepted step with scaled norm
+``<= xtol``, or a rejected one ``<= 100 xtol``: the damped Gauss-Newton direction cannot lower
+the cost at that scale, typically correspondences switching at the optimum; the translation part
+of the step is divided by the source's RMS radius), ``"converged_cost"`` (an accepted step
 decreased the cost by ``<= ftol * cost``), ``"converged_gradient"`` (scaled gradient
 ``<= gtol * cost``, e.g. an exact fit), ``"max_iters"``, ``"nonfinite"`` (the initial cost is NaN
 / Inf) and ``"stalled"`` (damping exceeded ``lambda_max`` without a decrease). The first three
@@ -62,6 +63,7 @@ __all__ = [
 STOP_REASONS = ("running", "converged_step", "converged_cost", "converged_gradient", "max_iters",
                 "nonfinite", "stalled")
 CONVERGED_REASONS = frozenset({"converged_step", "converged_cost", "converged_gradient"})
+_REJECTED_XTOL_MULT = 100.0  # a rejected step this small (x xtol) also ends the solve
 
 
 class LMParams(NamedTuple):
@@ -149,8 +151,9 @@ def _step(objective: Objective, solver: Solver, params: LMParams, scale, c: _Car
     new_ev = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), ev_try, ev)
     lam = jnp.where(accept, jnp.maximum(c.lam / params.lambda_factor, params.lambda_min),
                     c.lam * params.lambda_factor)
+    small = jnp.where(accept, params.xtol, _REJECTED_XTOL_MULT * params.xtol)
     reason = jnp.select(
-        [finite_step & (step <= params.xtol),
+        [finite_step & (step <= small),
          accept & (decrease <= params.ftol * ev.cost),
          accept & _grad_small(new_ev, scale, params),
          lam > params.lambda_max],
