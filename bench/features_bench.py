@@ -15,9 +15,9 @@ never as a success), ``robust`` (Open3D seed + overlap-aware refine) and Open3D'
 ``registration_ransac_based_on_feature_matching`` + point-to-plane ICP (with_scaling on Sim(3)
 cells), on the same auto voxel.
 
-Success: rotation error < ``--deg`` (default 2) degrees and relative scale error < 1 %. Times
-are warm wall-clock medians (the first call of each method, which compiles, is reported apart as
-``first_s``). Run ``python bench/features_bench.py [--quick]``; writes
+Success: rotation error < ``--deg`` (default 2) degrees and relative scale error < 1 %. Every
+method runs twice per cell; times are medians of the second (warm) call, and the very first call
+of each method, which compiles, is reported apart as ``first_s``. Run ``python bench/features_bench.py [--quick]``; writes
 ``bench/results/features_bench.json``.
 """
 
@@ -71,10 +71,23 @@ def _means(g):
     return np.asarray(g.means, np.float64)
 
 
+def _as_gaussians(x):
+    """Wrap a bare (N, 3) scan (the bunny) as isotropic Gaussians, as ``register`` expects."""
+    from splatreg.core.types import Gaussians
+
+    if hasattr(x, "means"):
+        return x
+    p = np.asarray(x, np.float32)
+    n = len(p)
+    return Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                     np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
+
+
 def _fast_lm(tgt, src, transform):
     from splatreg.api import register
     from splatreg.residuals.icp import ICP
 
+    tgt, src = _as_gaussians(tgt), _as_gaussians(src)
     res = register(tgt, src, init="fast", transform=transform,
                    residuals=[ICP(point_to_plane=True)])
     return np.asarray(res.T), {}
@@ -133,39 +146,45 @@ def _synthetic(grid, n, quick):
                 yield f"crop{crop}_s{seed}", t, s, T, "se3"
 
 
+def _call(m, tgt, src, transform, voxel):
+    if m == "open3d":
+        return _o3d_register(_means(tgt) if hasattr(tgt, "means") else tgt,
+                             _means(src) if hasattr(src, "means") else src,
+                             voxel, transform == "sim3"), {}
+    return METHODS[m](tgt, src, transform)
+
+
 def _run_cell(name, tgt, src, T_gt, transform, methods, deg, rows, first):
+    """Each method runs twice on the cell: the first call (which may compile for a new shape
+    bucket) is kept in ``cold_s``, the second is the warm ``time_s``."""
     voxel = None
     for m in methods:
-        t0 = time.perf_counter()
-        status, info = "ok", {}
-        try:
-            if m == "open3d":
-                T = _o3d_register(_means(tgt) if hasattr(tgt, "means") else tgt,
-                                  _means(src) if hasattr(src, "means") else src,
-                                  voxel, transform == "sim3")
-            else:
-                T, info = METHODS[m](tgt, src, transform)
-                if m == "fast":
-                    voxel = info["feature"]["voxel"]
-        except FeaturesUnavailable as e:
-            T, status = np.eye(4), f"unavailable: {e}"
-        except Exception as e:  # a peer or the LM failing on a cell is a failed cell, reported
-            T, status = np.eye(4), f"error: {type(e).__name__}: {e}"
-        dt = time.perf_counter() - t0
+        status, info, times = "ok", {}, []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            try:
+                T, info = _call(m, tgt, src, transform, voxel)
+            except FeaturesUnavailable as e:
+                T, status = np.eye(4), f"unavailable: {e}"
+            except Exception as e:  # a peer or the LM failing on a cell is a failed cell
+                T, status = np.eye(4), f"error: {type(e).__name__}: {e}"
+            times.append(time.perf_counter() - t0)
+        if m == "fast" and "feature" in info:
+            voxel = info["feature"]["voxel"]
         e = pose_error(T, T_gt)
         ok = e["rot_deg"] < deg and e["scale_err"] < 0.01
         flagged = bool(info.get("ambiguous", False))
-        rows.append(dict(cell=name, method=m, transform=transform, time_s=dt,
-                         success=bool(ok and not flagged), flagged=flagged,
+        rows.append(dict(cell=name, method=m, transform=transform, time_s=times[1],
+                         cold_s=times[0], success=bool(ok and not flagged), flagged=flagged,
                          wrong_unflagged=bool(not ok and not flagged), status=status, **e))
-        first.setdefault(m, dt)
+        first.setdefault(m, times[0])
 
 
 def _summary(rows, first):
     out = {}
     for (grid, m) in sorted({(r["grid"], r["method"]) for r in rows}):
         rs = [r for r in rows if r["grid"] == grid and r["method"] == m]
-        warm = [r["time_s"] for r in rs[1:]] or [rs[0]["time_s"]]
+        warm = [r["time_s"] for r in rs]
         out[f"{grid}/{m}"] = dict(
             n=len(rs), success=sum(r["success"] for r in rs),
             flagged=sum(r["flagged"] for r in rs),

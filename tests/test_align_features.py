@@ -21,20 +21,19 @@ def _err(T, T_gt):
 
 
 def test_fast_gate_20_uniform_rotations():
-    """init="fast": >= 19 of 20 uniformly drawn SO(3) rotations within 1 degree (the seed with
-    its keypoint ICP polish; the LM only tightens it, see the slow test through register)."""
+    """The issue's gate: register(init="fast") (the FPFH + RANSAC seed, then the LM under the
+    default residuals) recovers >= 19 of 20 uniformly drawn SO(3) rotations within 1 degree."""
+    from splatreg.api import register
+
     Rs = Rotation.random(20, random_state=11).as_matrix()
     errs = []
     for i, R in enumerate(Rs):
         tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=R, seed=i)
-        try:
-            T, info = feature_align(tgt, src, mode="fast", seed=0)
-            errs.append(_err(T, T_gt)["rot_deg"])
-        except FeaturesUnavailable:
-            errs.append(np.inf)
+        res = register(tgt, src, init="fast")
+        errs.append(_err(res.T, T_gt)["rot_deg"])
+        assert res.info["init"] == "fast", res.info["init"]  # the seed came from the features
     errs = np.array(errs)
     assert np.sum(errs < 1.0) >= 19, errs
-    assert info["feature"]["inliers"] >= 8 and info["path"] == "fast"
 
 
 @pytest.mark.parametrize("scale", [0.8, 1.3])
