@@ -77,6 +77,12 @@ _EXPORTS: dict[str, str] = {
     "add_metric": "splatreg.object_pose",
     "adds_metric": "splatreg.object_pose",
     "add_auc": "splatreg.object_pose",
+    # photometric refinement, camera localization, before/after pictures
+    "refine_photometric": "splatreg.residuals.photometric",
+    "Photometric": "splatreg.residuals.photometric",
+    "localize_camera": "splatreg.camera_loc",
+    "coarse_localize_camera": "splatreg.camera_loc",
+    "save_before_after": "splatreg.preview",
 }
 
 _SUBMODULES = {
@@ -91,6 +97,7 @@ _SUBMODULES = {
     "spatial_index",
     "residuals", "solvers", "quality", "testing",
     "bundle", "pose_graph", "object_pose",
+    "camera_loc", "preview",
 }
 
 __all__ = sorted(_EXPORTS) + sorted(_SUBMODULES) + ["__version__"]

@@ -95,6 +95,8 @@ def add_align(sub) -> None:
                         "(default: global)")
     p.add_argument("--quality", default="full", help="full|balanced|low|auto or a 0..1 float")
     p.add_argument("--max-iters", type=int, default=None)
+    p.add_argument("--preview", metavar="PNG", default=None,
+                   help="also write a before/after picture of the pair to this PNG")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_align)
 
@@ -111,6 +113,7 @@ def cmd_align(args) -> int:
     from splatreg.io import load_ply, save_ply
     from splatreg.transform import apply_transform
 
+    _check_preview_path(args.preview)
     prog = Progress(quiet=False)
     with prog.stage(f"loading {args.target} and {args.source}"):
         target, source = load_ply(args.target), load_ply(args.source)
@@ -119,9 +122,20 @@ def cmd_align(args) -> int:
                        quality=_quality_arg(args.quality), max_iters=args.max_iters)
     with prog.stage(f"writing {args.output}"):
         save_ply(apply_transform(source, res.T), args.output)
+    if args.preview:
+        from splatreg.preview import save_before_after
+
+        with prog.stage(f"writing preview {args.preview}"):
+            save_before_after(target, source, res.T, args.preview)
     out = _result_dict(res)
     print(json.dumps(out, indent=2) if args.json else _format_result(out))
     return 0
+
+
+def _check_preview_path(path) -> None:
+    """``--preview``: fail before the (long) registration when the PNG cannot be written."""
+    if path is not None and not Path(path).resolve().parent.is_dir():
+        raise ValueError(f"--preview: folder of {path!r} does not exist")
 
 
 def _init_name(init) -> str:
@@ -149,6 +163,8 @@ def add_merge(sub) -> None:
     p.add_argument("--transform", default="sim3", choices=("se3", "sim3"))
     p.add_argument("--init", default="global", type=_init_arg)
     p.add_argument("--quality", default="full")
+    p.add_argument("--preview", metavar="PNG", default=None,
+                   help="also write a before/after picture (reference + the others) to this PNG")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_merge)
 
@@ -159,13 +175,15 @@ def cmd_merge(args) -> int:
 
     if len(args.inputs) < 2:
         raise ValueError("merge: give at least two input PLY files")
+    _check_preview_path(args.preview)
     prog = Progress()
     with prog.stage(f"loading {len(args.inputs)} splats"):
         gs = [load_ply(p) for p in args.inputs]
-    results = {}
+    results, transforms = {}, {}
 
     def report(i, n, res):
         results[args.inputs[i]] = _result_dict(res)
+        transforms[i] = np.asarray(res.T)
         prog.note(f"  registered {args.inputs[i]} ({len(results)}/{n - 1}): "
                   f"rmse {res.info.get('rmse')}, scale {res.scale:.4g}")
 
@@ -176,6 +194,13 @@ def cmd_merge(args) -> int:
                       quality=_quality_arg(args.quality), progress=report)
     with prog.stage(f"writing {args.output}"):
         save_ply(fused, args.output)
+    if args.preview:
+        from splatreg.preview import save_before_after
+
+        others = sorted(transforms)
+        with prog.stage(f"writing preview {args.preview}"):
+            save_before_after(gs[args.ref], [gs[i] for i in others],
+                              [transforms[i] for i in others], args.preview)
     summary = {"n_in": [len(g) for g in gs], "n_out": len(fused), "registrations": results}
     print(json.dumps(summary, indent=2) if args.json else
           f"fused {sum(summary['n_in']):,} Gaussians -> {summary['n_out']:,} ({args.output})")
