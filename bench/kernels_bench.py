@@ -3,15 +3,21 @@
 * ``knn`` -- exact k-nearest search, k = 1 and k = 16, N queries against N surface-like
   anchors (N = 20k and 200k; ``--quick`` 5k and 20k): anchors and queries are two independent
   area-uniform samplings of the synthetic ``asymmetric`` object (queries jittered by a quarter
-  of the anchor spacing, as ICP correspondences are), float32. Methods: splatreg's
+  of the anchor spacing, as ICP correspondences are), float32. Besides these ``aligned``
+  queries, each size also runs the same queries as a registration solver sees them in its
+  first iterations, off the anchor surface: rotated 10 and 30 degrees about the centroid
+  (``rot10`` / ``rot30``) and shifted by 5% of the bounding-box diagonal (``offset5%``); these
+  rows compare splatreg, cKDTree and Open3D's batched search only. Methods: splatreg's
   :class:`~splatreg.spatial_index.SpatialIndex` (``build_index`` + ``knn_query``), scipy's
   ``cKDTree`` (build + ``query``, its default single worker), Open3D's ``KDTreeFlann`` (build +
   one ``search_knn_vector_3d`` call per query, the Python loop its API requires) and Open3D's
   batched ``core.nns.NearestNeighborSearch`` (build + ``knn_search``). Times are the best of
-  ``--repeats`` interleaved runs (``block_until_ready``); splatreg's compile time (first call
-  minus the best warm call) is reported apart. ``x ckd`` is the total over cKDTree's total,
-  ``q x ckd`` the query alone over cKDTree's query (the ICP loop reuses one index). ``max|dd|``
-  is the largest distance difference to cKDTree (all methods must be exact).
+  ``--repeats`` runs (``block_until_ready``); splatreg's compile time (first call minus the best
+  warm call) is reported apart. ``x ckd`` is the wall total over cKDTree's, ``q x ckd`` the
+  query alone over cKDTree's query (the ICP loop reuses one index); ``cpu s`` / ``cpu x ckd``
+  are the same totals in process CPU time (all threads), which a machine shared with other
+  jobs distorts far less than wall time. ``max|dd|`` is the largest distance difference to
+  cKDTree (all methods must be exact).
 
 Run: ``python bench/kernels_bench.py`` (``--quick`` for the small sizes). Prints one table per
 section and merges its results into ``bench/results/kernels_bench.json`` under the section's key
@@ -21,6 +27,7 @@ section and merges its results into ``bench/results/kernels_bench.json`` under t
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -31,18 +38,33 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # benchmark this checkout's splatreg, not another installed one
 RESULTS = ROOT / "bench" / "results" / "kernels_bench.json"
 SHAPE = "asymmetric"
 
 
+class Clock:
+    """Best wall and best process-CPU time of repeated calls (``Clock.best(fn, repeats)``)."""
+
+    def __init__(self, wall: float = np.inf, cpu: float = np.inf):
+        self.wall, self.cpu = wall, cpu
+
+    def __add__(self, other):
+        return Clock(self.wall + other.wall, self.cpu + other.cpu)
+
+    @staticmethod
+    def best(fn, repeats: int):
+        clock, out = Clock(), None
+        for _ in range(repeats):
+            w, c = time.perf_counter(), time.process_time()
+            out = fn()
+            clock.wall = min(clock.wall, time.perf_counter() - w)
+            clock.cpu = min(clock.cpu, time.process_time() - c)
+        return clock, out
+
+
 def _best(fn, repeats: int):
-    """Best wall time of ``repeats`` calls of ``fn`` and its last result."""
-    best, out = np.inf, None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
+    return Clock.best(fn, repeats)
 
 
 def _machine() -> dict:
@@ -74,6 +96,26 @@ def _knn_data(n: int):
     return anchors, queries
 
 
+def _query_sets(anchors, queries) -> dict:
+    """The aligned queries and their off-surface variants (see the module docstring)."""
+    centre = anchors.mean(0)
+    diag = float(np.linalg.norm(anchors.max(0) - anchors.min(0)))
+    ax = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+    kx = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+
+    def rotated(deg):
+        t = np.deg2rad(deg)
+        r = np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * kx @ kx
+        return ((queries - centre) @ r.T + centre).astype(np.float32)
+
+    shift = 0.05 * diag * np.ones(3) / np.sqrt(3.0)
+    return {"aligned": queries, "rot10": rotated(10), "rot30": rotated(30),
+            "offset5%": (queries + shift).astype(np.float32)}
+
+
+OFF_SURFACE_METHODS = ("splatreg SpatialIndex", "scipy cKDTree", "open3d core.nns (batched)")
+
+
 def _splatreg_knn(anchors, queries, k: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
@@ -83,9 +125,7 @@ def _splatreg_knn(anchors, queries, k: int, repeats: int) -> dict:
     a, q = jnp.asarray(anchors), jnp.asarray(queries)
 
     def build():
-        index = build_index(a)
-        jax.block_until_ready(index.cell)
-        return index
+        return jax.block_until_ready(build_index(a))
 
     def query(index):
         return jax.block_until_ready(knn_query(index, q, k))
@@ -95,8 +135,8 @@ def _splatreg_knn(anchors, queries, k: int, repeats: int) -> dict:
     cold = time.perf_counter() - t0
     tb, index = _best(build, repeats)
     tq, (idx, dist) = _best(lambda: query(index), repeats)
-    return dict(build=tb, query=tq, compile=max(cold - tb - tq, 0.0), idx=np.asarray(idx),
-                dist=np.asarray(dist))
+    return dict(build=tb, query=tq, compile=max(cold - tb.wall - tq.wall, 0.0),
+                idx=np.asarray(idx), dist=np.asarray(dist))
 
 
 def _ckdtree_knn(anchors, queries, k: int, repeats: int) -> dict:
@@ -154,41 +194,45 @@ KNN_METHODS = {
 }
 
 
+def _knn_row(n, qname, k, name, r, ref) -> dict:
+    total, ref_total = r["build"] + r["query"], ref["build"] + ref["query"]
+    return dict(
+        size=n, queries=qname, k=k, method=name, build_s=r["build"].wall,
+        query_s=r["query"].wall, total_s=total.wall, ratio_vs_ckdtree=total.wall / ref_total.wall,
+        query_ratio_vs_ckdtree=r["query"].wall / ref["query"].wall, cpu_total_s=total.cpu,
+        cpu_ratio_vs_ckdtree=total.cpu / ref_total.cpu, compile_s=r.get("compile"),
+        max_abs_dist_diff=float(np.max(np.abs(r["dist"] - ref["dist"]))),
+        index_agreement=float(np.mean(r["idx"] == ref["idx"])))
+
+
 def bench_knn(args) -> dict:
     sizes = [5000, 20000] if args.quick else [20000, 200000]
     rows = []
     for n in sizes:
-        anchors, queries = _knn_data(n)
-        for k in (1, 16):
-            res = {}
-            for name, fn in KNN_METHODS.items():
-                res[name] = fn(anchors, queries, k, args.repeats)
+        anchors, aligned = _knn_data(n)
+        for (qname, queries), k in itertools.product(_query_sets(anchors, aligned).items(),
+                                                     (1, 16)):
+            res = {name: fn(anchors, queries, k, args.repeats)
+                   for name, fn in KNN_METHODS.items()
+                   if qname == "aligned" or name in OFF_SURFACE_METHODS}
             ref = res["scipy cKDTree"]
-            ref_total = ref["build"] + ref["query"]
-            for name, r in res.items():
-                total = r["build"] + r["query"]
-                rows.append(dict(
-                    size=n, k=k, method=name, build_s=r["build"], query_s=r["query"],
-                    total_s=total, ratio_vs_ckdtree=total / ref_total,
-                    query_ratio_vs_ckdtree=r["query"] / ref["query"],
-                    compile_s=r.get("compile"),
-                    max_abs_dist_diff=float(np.max(np.abs(r["dist"] - ref["dist"]))),
-                    index_agreement=float(np.mean(r["idx"] == ref["idx"])),
-                ))
-            print(f"  knn n={n} k={k} done", file=sys.stderr, flush=True)
+            rows += [_knn_row(n, qname, k, name, r, ref) for name, r in res.items()]
+            print(f"  knn n={n} {qname} k={k} done", file=sys.stderr, flush=True)
     return dict(machine=_machine(), shape=SHAPE, repeats=args.repeats, rows=rows)
 
 
 def print_knn(out: dict) -> None:
-    head = ("size", "k", "method", "build s", "query s", "total s", "x ckd", "q x ckd",
-            "compile s", "max|dd|")
+    head = ("size", "queries", "k", "method", "build s", "query s", "total s", "x ckd",
+            "q x ckd", "cpu s", "cpu x ckd", "compile s", "max|dd|")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in out["rows"]:
         comp = "" if r["compile_s"] is None else f"{r['compile_s']:.2f}"
-        print(f"| {r['size']} | {r['k']} | {r['method']} | {r['build_s']:.4f} | "
+        print(f"| {r['size']} | {r.get('queries', 'aligned')} | {r['k']} | {r['method']} | "
+              f"{r['build_s']:.4f} | "
               f"{r['query_s']:.4f} | {r['total_s']:.4f} | {r['ratio_vs_ckdtree']:.2f} | "
-              f"{r['query_ratio_vs_ckdtree']:.2f} | {comp} | {r['max_abs_dist_diff']:.1e} |")
+              f"{r['query_ratio_vs_ckdtree']:.2f} | {r['cpu_total_s']:.4f} | "
+              f"{r['cpu_ratio_vs_ckdtree']:.2f} | {comp} | {r['max_abs_dist_diff']:.1e} |")
 
 
 SECTIONS = {"knn": (bench_knn, print_knn)}

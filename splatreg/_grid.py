@@ -15,6 +15,11 @@ after every valid one). Two properties make the queries cheap and exact:
   distinct buckets and a box never yields an anchor twice, even under hash collisions (a
   collision only adds anchors of some far cell, which the exact distance test then rejects).
 
+The index also holds the anchors in a second order, along a Hilbert curve, cut into *leaves* of
+``LEAF`` (32) consecutive anchors, each with the bounding box of its anchors: queries far from
+the anchors (whose neighbours lie beyond any 8-cell box) prune whole leaves by their box
+distance instead of listing cells.
+
 The grid never decides an answer: it only lists candidates, and every query checks that the
 listed boxes cover a ball that contains its answer (see :mod:`splatreg._knn`).
 
@@ -26,7 +31,6 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -34,6 +38,7 @@ SB_BITS = 3
 SB = 1 << SB_BITS  # superblock edge, in cells; also the widest box a query may enumerate
 RES = SB**3
 _PRIMES = (73856093, 19349663, 83492791)
+LEAF = 32  # anchors per leaf (a run of Hilbert-ordered anchors with a bounding box)
 _CLAMP = 1 << 28  # cell coordinates are clamped here (far points simply find nothing)
 _ORDER_BITS = 10  # Hilbert ordering grid: 1024 cells per axis
 _SPACING_SAMPLES = 128
@@ -117,8 +122,8 @@ def estimate_spacing(points, valid):
 
     def counts(carry, p, ok):
         d2 = jnp.where(ok[None, :], sq(p), jnp.inf)  # int-valued where-sums vectorise on CPU
-        c2 = jnp.sum(jnp.where(d2 <= 4 * s * s, 1, 0), 1)
-        c4 = jnp.sum(jnp.where(d2 <= 16 * s * s, 1, 0), 1)
+        c2 = jnp.sum(jnp.where(d2 <= 4 * s * s, 1, 0), 1, dtype=jnp.int32)
+        c4 = jnp.sum(jnp.where(d2 <= 16 * s * s, 1, 0), 1, dtype=jnp.int32)
         return carry[0] + c2, carry[1] + c4
 
     z = jnp.zeros(rows.shape, jnp.int32)
@@ -164,28 +169,68 @@ def sort_perm(keys, key_bits: int):
 # --------------------------------------------------------------------------- build
 
 
-def build_grid(points, valid, cell, n_sb: int) -> dict:
-    """Sorted anchors and bucket table of the grid (see the module docstring). Traceable."""
-    m = points.shape[0]
-    dt = points.dtype
-    big = jnp.asarray(jnp.finfo(dt).max, dt)
-    origin = jnp.min(jnp.where(valid[:, None], points, big), 0)
-    origin = jnp.where(jnp.any(valid), origin, jnp.zeros((3,), dt))
-    inv = 1 / cell
+def _level(points, valid, origin, cell, n_sb: int):
+    """One grid level: anchors sorted by bucket (masked last) and the bucket start table."""
     t = RES * n_sb
-    c = cell_coords(points, origin, inv)
+    c = cell_coords(points, origin, 1 / cell)
     b = jnp.where(valid, bucket_ids(c, n_sb), t)
     perm = sort_perm(b, t.bit_length())
     counts = jnp.zeros((t + 1,), jnp.int32).at[b].add(1)
     start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:t], dtype=jnp.int32)])
-    srt = points[perm]
+    return points[perm], perm, start, c
+
+
+def leaf_count(m: int) -> int:
+    """Number of leaves (runs of ``LEAF`` consecutive Hilbert-ordered anchors) for ``m``."""
+    return -(-int(m) // LEAF)
+
+
+def _leaves(points, valid, origin, cell, shift):
+    """Anchors sorted along a Hilbert curve (masked last) and the box of each leaf.
+
+    Leaf ``j`` is sorted positions ``j * LEAF .. j * LEAF + LEAF - 1``; its box is the tight
+    bounding box of its valid anchors (``+inf`` / ``-inf`` corners when it holds none)."""
+    m, dt = points.shape[0], points.dtype
+    c = cell_coords(points, origin, 2 / cell)
+    code = hilbert_codes(jnp.clip(c >> shift, 0, (1 << _ORDER_BITS) - 1))
+    perm = sort_perm(jnp.where(valid, code, 1 << (3 * _ORDER_BITS)), 3 * _ORDER_BITS + 1)
+    srt, ok = points[perm], valid[perm]
+    pad = leaf_count(m) * LEAF - m
+    big = jnp.asarray(jnp.inf, dt)
+    lo = jnp.concatenate([jnp.where(ok[:, None], srt, big), jnp.full((pad, 3), big, dt)])
+    hi = jnp.concatenate([jnp.where(ok[:, None], srt, -big), jnp.full((pad, 3), -big, dt)])
+    return (srt, perm, jnp.min(lo.reshape(-1, LEAF, 3), 1), jnp.max(hi.reshape(-1, LEAF, 3), 1))
+
+
+def build_grid(points, valid, cell, n_sb: int) -> dict:
+    """Sorted anchors, bucket table and leaves (see the module docstring). Traceable.
+
+    ``sx/sy/sz/perm`` are ``(2M,)``: the bucket-sorted anchors, then the Hilbert-sorted ones
+    (the leaf order); ``start`` is ``(T + 1,)``; ``leaf_lo`` / ``leaf_hi`` are
+    ``(ceil(M / LEAF), 3)``."""
+    dt = points.dtype
+    big = jnp.asarray(jnp.finfo(dt).max, dt)
+    origin = jnp.min(jnp.where(valid[:, None], points, big), 0)
+    origin = jnp.where(jnp.any(valid), origin, jnp.zeros((3,), dt))
+    s0, p0, start, c = _level(points, valid, origin, cell, n_sb)
     extent = jnp.max(jnp.where(valid[:, None], c, 0))
     shift = jnp.sum((2 * extent + 1) >> (_ORDER_BITS + jnp.arange(22, dtype=jnp.int32)) > 0)
-    return dict(sx=srt[:, 0], sy=srt[:, 1], sz=srt[:, 2], perm=perm, start=start,
-                origin=origin, order_shift=shift.astype(jnp.int32))
+    shift = shift.astype(jnp.int32)
+    s1, p1, lo, hi = _leaves(points, valid, origin, cell, shift)
+    srt = jnp.concatenate([s0, s1])
+    return dict(sx=srt[:, 0], sy=srt[:, 1], sz=srt[:, 2], perm=jnp.concatenate([p0, p1]),
+                start=start, leaf_lo=lo, leaf_hi=hi, origin=origin, order_shift=shift)
 
 
 # --------------------------------------------------------------------------- boxes
+
+
+def _rows_center_out(w: int):
+    """The ``w x w`` (y, z) row offsets of a box, nearest the box centre first (static)."""
+    offs = sorted(((y, z) for y in range(w) for z in range(w)),
+                  key=lambda t: ((t[0] - (w - 1) / 2) ** 2 + (t[1] - (w - 1) / 2) ** 2, t))
+    return (jnp.asarray([t[0] for t in offs], jnp.int32), jnp.asarray([t[1] for t in offs],
+                                                                        jnp.int32))
 
 
 def box_ranges(start, a, b, w: int, n_sb: int):
@@ -194,12 +239,13 @@ def box_ranges(start, a, b, w: int, n_sb: int):
     ``a, b`` are ``(..., 3)`` int32 corners. Returns ``(run_start, run_len, b_clipped)`` with
     ``run_* (..., w^2, 2)``: for each (y, z) row of the box, its x-run split at the superblock
     boundary into at most two contiguous ranges. Together they hold every anchor of the box,
-    each exactly once.
+    each exactly once. Rows come centre-out, so a candidate list cut at a budget keeps the
+    anchors nearest the box centre (a cut list still gives a tight k-th distance bound).
     """
     b = jnp.minimum(b, a + (w - 1))
-    off = jnp.arange(w, dtype=jnp.int32)
-    y = a[..., 1:2] + jnp.repeat(off, w)
-    z = a[..., 2:3] + jnp.tile(off, w)
+    oy, oz = _rows_center_out(w)
+    y = a[..., 1:2] + oy
+    z = a[..., 2:3] + oz
     row_ok = (y <= b[..., 1:2]) & (z <= b[..., 2:3])
     x0, x1 = a[..., 0:1], b[..., 0:1]
     xs = ((x0 >> SB_BITS) + 1) << SB_BITS

@@ -28,12 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg import _grid
-from splatreg._knn import knn_sorted_positions
+from splatreg._knn import knn_ids
 from splatreg.core.types import Gaussians, validate_points
 
 __all__ = ["SpatialIndex", "build_index", "knn_query", "nearest"]
 
-_GRID_KEYS = ("sx", "sy", "sz", "perm", "start", "origin", "order_shift")
+_GRID_KEYS = ("sx", "sy", "sz", "perm", "start", "leaf_lo", "leaf_hi", "origin",
+              "order_shift")
 _RADIUS_CHUNK = 4096  # queries per step of the looped :meth:`SpatialIndex.radius`
 
 
@@ -101,16 +102,20 @@ class SpatialIndex:
     Args:
       points: ``(M, 3)`` positions to index (the anchor means), ``M >= 1``, finite floats.
       cell: voxel edge in the points' units. ``None`` auto-derives it from the median anchor
-        spacing ``s`` (nearest distinct neighbour, over 128 strided anchors) and the local
-        dimension: about 11 anchors within one cell of an anchor, i.e. ``4 s`` on a uniformly
-        sampled surface and ``2.5 s`` in a uniform volume (clamped to ``[s, 8 s]``). A radius up
-        to about 3 cells is served from at most 8 cells a side. Must be > 0.
+        spacing ``s`` (nearest distinct neighbour, over 128 strided anchors of an evenly strided
+        subset of at most 32768) and the local dimension: about 11 anchors within one cell of
+        an anchor, i.e. ``4 s`` on a uniformly sampled surface and ``2.5 s`` in a uniform volume
+        (clamped to ``[s, 8 s]``). Radii up to 2.5 cells are served from the grid (wider ones
+        scan every anchor); knn queries far from the anchors prune runs of 32 anchors by their
+        bounding boxes instead. Must be > 0. Any positive cell gives exact answers; a cell far
+        from the auto one is only slower.
       mask: optional ``(M,)`` bool; ``False`` rows (padding) are never returned by any query
         (``knn`` fills slots beyond the number of valid anchors with masked rows at distance
         ``inf``, as :func:`splatreg.geometry._search.knn_brute` does).
 
-    Attributes: ``points``, ``mask``, ``cell`` (grid voxel edge), ``spacing`` (the median
-    spacing estimate; 0 when every point coincides). Difference from the PyTorch reference:
+    Attributes: ``points``, ``mask``, ``cell`` (grid voxel edge, a scalar array), ``spacing``
+    (the median spacing estimate, a scalar array; 0 when every point coincides; use it, not
+    ``cell``, as "the typical point spacing"). Difference from the PyTorch reference:
     the index is an immutable pytree, so it can be passed into ``jit`` / ``vmap`` and the
     solvers re-find correspondences inside a compiled loop with :func:`knn_query`.
 
@@ -131,7 +136,7 @@ class SpatialIndex:
     def _set(self, points, mask, cell, spacing, grid, n_sb):
         self.points, self.mask, self.cell, self.spacing = points, mask, cell, spacing
         self._grid_arrays = dict(grid)
-        self._n_sb = int(n_sb)
+        self._n_sb = int(n_sb)  # hash-table size, in superblocks
 
     # ------------------------------------------------------------------ pytree
 
@@ -290,9 +295,9 @@ def _knn_jit(index: SpatialIndex, queries, k: int):
     dt = jnp.result_type(queries.dtype, index.points.dtype)
     q = queries.astype(dt)
     if q.shape[0] == 0:
-        return jnp.zeros((0, k), jnp.int32), jnp.zeros((0, k), dt), jnp.zeros((2,), jnp.int32)
-    pos, d2, stats = knn_sorted_positions(index._grid(), q, k, index._n_sb)
-    return index._grid_arrays["perm"][pos], jnp.sqrt(d2), stats
+        return jnp.zeros((0, k), jnp.int32), jnp.zeros((0, k), dt), jnp.zeros((3,), jnp.int32)
+    ids, d2, stats = knn_ids(index._grid(), q, k, index._n_sb)
+    return ids, jnp.sqrt(d2), stats
 
 
 def knn_query(index: SpatialIndex, queries, k: int):

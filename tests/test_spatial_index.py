@@ -114,31 +114,110 @@ def test_knn_matches_brute_force(clouds, name, k):
 
 @pytest.mark.parametrize("name", ["random", "surface", "clustered"])
 def test_knn_matches_ckdtree(clouds, name):
-    """Tie-free clouds: indices and distances equal scipy's cKDTree exactly."""
+    """Indices and distances equal scipy's cKDTree (indices: on rows without float32 ties)."""
     a, q, index = clouds[name]
     idx, dist = knn_query(index, jnp.asarray(q), 5)
-    ref_d, ref_i = cKDTree(a.astype(np.float64)).query(q.astype(np.float64), 5)
-    np.testing.assert_array_equal(np.asarray(idx), ref_i)
+    ref_d, ref_i = cKDTree(a.astype(np.float64)).query(q.astype(np.float64), 6)
+    # rows whose neighbours tie within float32 rounding may order them either way
+    tied = np.any(np.diff(ref_d, axis=1) <= 1e-6 * ref_d[:, 1:], axis=1)
+    assert tied.mean() < 0.05
+    ref_d, ref_i = ref_d[:, :5], ref_i[:, :5]
+    np.testing.assert_array_equal(np.asarray(idx)[~tied], ref_i[~tied])
     np.testing.assert_allclose(np.asarray(dist), ref_d, rtol=1e-5, atol=1e-6)
     i1, d1 = nearest(index, jnp.asarray(q))
-    np.testing.assert_array_equal(np.asarray(i1), ref_i[:, 0])
+    np.testing.assert_array_equal(np.asarray(i1)[~tied], ref_i[~tied, 0])
     np.testing.assert_allclose(np.asarray(d1), ref_d[:, 0], rtol=1e-5, atol=1e-6)
 
 
 def test_fallback_tiers_run_and_stay_exact(clouds):
-    """Far queries, overflowing cells and margin misses reach tiers 2 and 3; results are exact
-    there too (asserted above per cloud); here: the tiers really ran."""
-    retried = brute_rows = 0
+    """Far queries, overflowing cells and margin misses reach the retry and leaf tiers, and an
+    index with fewer valid anchors than k the brute-force one; results are exact there too
+    (asserted per cloud above and in test_mask_rows_never_returned); here: every tier ran."""
+    totals = np.zeros(3, int)
     for name in CLOUDS:
         a, q, index = clouds[name]
         for k in (1, 5):
-            _, _, stats = _knn_jit(index, jnp.asarray(q), k)
-            retried += int(stats[0])
-            brute_rows += int(stats[1])
-    assert retried > 0 and brute_rows > 0
-    a, q, index = clouds["one_cell"]  # every row overflows the candidate budget
-    _, _, stats = _knn_jit(index, jnp.asarray(q), 1)
-    assert int(stats[1]) == len(q)
+            totals += np.asarray(_knn_jit(index, jnp.asarray(q), k)[2])
+    assert totals[0] > 0 and totals[1] > 0 and totals[2] == 0, totals
+    a, q, index = clouds["one_cell"]  # every row overflows the per-box candidate budget
+    stats = np.asarray(_knn_jit(index, jnp.asarray(q), 1)[2])
+    assert stats[1] == len(q) and stats[2] == 0
+    few = np.zeros(M, bool)
+    few[[7, 100, 300]] = True
+    index = build_index(jnp.asarray(clouds["surface"][0]), mask=jnp.asarray(few))
+    stats = np.asarray(_knn_jit(index, jnp.asarray(q), 5)[2])
+    assert stats[2] == len(q)
+
+
+def _rotate(p, deg, axis=(1.0, 2.0, 3.0)):
+    """``p`` rotated by ``deg`` degrees about its centroid (Rodrigues)."""
+    ax = np.asarray(axis) / np.linalg.norm(axis)
+    kx = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+    t = np.deg2rad(deg)
+    r = np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * kx @ kx
+    c = p.mean(0)
+    return ((p - c) @ r.T + c).astype(F32)
+
+
+def off_surface_queries(a, rng, kind):
+    """Q queries off the anchor surface: the cloud as the registration solver sees it."""
+    diag = float(np.linalg.norm(a.max(0) - a.min(0)))
+    q = torus(Q, rng).astype(F32)
+    if kind == "offset":
+        return (q + 0.05 * diag / np.sqrt(3)).astype(F32)
+    if kind == "far":  # outside the bounding box by about 10 diagonals
+        d = rng.standard_normal((Q, 3))
+        return (a.mean(0) + 10 * diag * d / np.linalg.norm(d, axis=1, keepdims=True)).astype(F32)
+    return _rotate(q, {"rot10": 10, "rot30": 30}[kind])
+
+
+@pytest.mark.parametrize("kind", ["rot10", "rot30", "offset", "far"])
+def test_off_surface_queries_match_ckdtree(clouds, kind):
+    """Queries several cells off the surface (rotated, offset, far outside the box) reach the
+    leaf tier and equal cKDTree exactly, k = 1 and 5."""
+    a, _, index = clouds["surface"]
+    q = off_surface_queries(a, np.random.default_rng(7), kind)
+    tree = cKDTree(a.astype(np.float64))
+    leaf_rows = 0
+    for k in (1, 5):
+        idx, dist, stats = _knn_jit(index, jnp.asarray(q), k)
+        leaf_rows += int(stats[1])
+        assert_knn_exact(a, q, idx, dist, k)
+        ref_d, ref_i = tree.query(q.astype(np.float64), k + 1)
+        np.testing.assert_allclose(np.asarray(dist), ref_d[:, :k], rtol=1e-5, atol=1e-6)
+        # indices too, except on rows with neighbours tied within float32 rounding (far rows)
+        tied = np.any(np.diff(ref_d, axis=1) <= 1e-6 * ref_d[:, 1:], axis=1)
+        assert tied.mean() < 0.2
+        np.testing.assert_array_equal(np.asarray(idx)[~tied], ref_i[~tied, :k])
+    assert leaf_rows > 0
+
+
+def test_off_surface_many_leaves_match_ckdtree():
+    """4096 anchors (128 leaves, so the leaf tier prunes most of them), queries rotated 30 deg
+    and offset: equal to cKDTree (one extra compiled shape, k = 5)."""
+    rng = np.random.default_rng(9)
+    a = torus(4096, rng).astype(F32)
+    q = np.concatenate([_rotate(torus(256, rng).astype(F32), 30),
+                        (torus(256, rng) + 0.08).astype(F32)])
+    index = build_index(jnp.asarray(a))
+    idx, dist, stats = _knn_jit(index, jnp.asarray(q), 5)
+    assert int(stats[1]) > len(q) // 4
+    ref_d, ref_i = cKDTree(a.astype(np.float64)).query(q.astype(np.float64), 5)
+    np.testing.assert_array_equal(np.asarray(idx), ref_i)
+    np.testing.assert_allclose(np.asarray(dist), ref_d, rtol=1e-5, atol=1e-6)
+
+
+def test_off_surface_queries_with_mask(clouds):
+    """Masked anchors (40%, plus whole masked regions) never come back off the surface."""
+    a, _, _ = clouds["surface"]
+    rng = np.random.default_rng(8)
+    valid = (rng.uniform(size=M) < 0.6) & (a[:, 0] < 0.8)
+    index = build_index(jnp.asarray(a), mask=jnp.asarray(valid))
+    for kind in ("rot30", "far"):
+        q = off_surface_queries(a, rng, kind)
+        idx, dist = index.knn(jnp.asarray(q), 5)
+        assert valid[np.asarray(idx)].all()
+        assert_knn_exact(a, q, idx, dist, 5, valid)
 
 
 def test_mask_rows_never_returned(clouds):
@@ -154,7 +233,7 @@ def test_mask_rows_never_returned(clouds):
     few = np.zeros(M, bool)
     few[[7, 100, 300]] = True
     index = build_index(jnp.asarray(a), mask=jnp.asarray(few))
-    idx, dist = np.asarray(index.knn(jnp.asarray(q), 5)[0]), np.asarray(index.knn(jnp.asarray(q), 5)[1])
+    idx, dist = (np.asarray(x) for x in index.knn(jnp.asarray(q), 5))
     assert np.all(np.isfinite(dist[:, :3])) and np.all(np.isinf(dist[:, 3:]))
     assert set(idx[:, :3].ravel().tolist()) <= {7, 100, 300}
     assert not few[idx[:, 3:]].any()
@@ -217,21 +296,23 @@ def test_jit_vmap_while_loop_equal_eager(clouds):
         indices = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *built)
 
         def body(i, carry):
-            q, acc = carry
+            q, acc, _, _ = carry
             idx, dist = jax.vmap(f_nearest)(indices, q)
-            return q + shift, acc + dist.sum()
+            return q + shift, acc + dist.sum(), idx, dist
 
-        q_end, acc = jax.lax.fori_loop(0, 2, body, (q, jnp.zeros((), F32)))
-        return jax.vmap(lambda ix, x: f_knn_query(ix, x, 1))(indices, q_end), acc
+        zi, zd = jnp.zeros(q.shape[:2], jnp.int32), jnp.zeros(q.shape[:2], F32)
+        _, acc, idx, dist = jax.lax.fori_loop(0, 3, body, (q, jnp.zeros((), F32), zi, zd))
+        return idx, dist, acc
 
-    (idx, dist), acc = run(jnp.stack([jnp.asarray(clouds[n][0]) for n in names]), q0)
+    idx, dist, acc = run(jnp.stack([jnp.asarray(clouds[n][0]) for n in names]), q0)
     want = 0.0
     for b, n in enumerate(names):
         index = clouds[n][2]
         q1 = q0[b] + shift
         q2 = q1 + shift
         want += float(nearest(index, q0[b])[1].sum()) + float(nearest(index, q1)[1].sum())
-        ei, ed = knn_query(index, q2, 1)
+        ei, ed = nearest(index, q2)
+        want += float(ed.sum())
         np.testing.assert_array_equal(np.asarray(idx[b]), np.asarray(ei))
         np.testing.assert_allclose(np.asarray(dist[b]), np.asarray(ed), rtol=1e-6)
     np.testing.assert_allclose(float(acc), want, rtol=1e-5)
@@ -292,6 +373,27 @@ def test_radius_on_anchors_finds_duplicates(clouds):
     qi, ai = index.radius(jnp.asarray(a), 0.0)
     assert len(qi) == 4 * M  # each anchor meets its 4 copies (itself included)
     assert np.all(a[np.asarray(qi)] == a[np.asarray(ai)])
+
+
+def test_radius_masked_duplicates_small_query_box():
+    """Regression: queries inside a few cells, anchors duplicated with some copies masked, radii
+    served by the grid path (boxes up to 8 cells): exactly the brute-force pairs."""
+    rng = np.random.default_rng(21)
+    base = rng.uniform(0, 1, (64, 3))
+    a = np.concatenate([base, base, base[:32], rng.uniform(0, 1, (M - 160, 3))]).astype(F32)
+    valid = rng.uniform(size=M) < 0.6
+    valid[:64] = False  # the first copy of every duplicated site masked
+    index = build_index(jnp.asarray(a), mask=jnp.asarray(valid))
+    c = float(index.cell)
+    q = (base[:4] + rng.uniform(-0.5, 0.5, (4, 3)) * c).astype(F32)  # within ~2 cells
+    q = np.concatenate([q, a[:4], a[64:68]])
+    q = q[np.arange(Q) % len(q)]  # the other tests' query count (shared compiled shapes)
+    d = brute(a, q, valid).astype(F32)
+    for r in [0.4 * c, 1.7 * c, 2.4 * c]:  # boxes of 3, 5 and 8 cells
+        qi, ai = index.radius(jnp.asarray(q), r)
+        want_q, want_a = np.nonzero(d <= F32(r))
+        np.testing.assert_array_equal(np.asarray(qi), want_q)
+        np.testing.assert_array_equal(np.asarray(ai), want_a)
 
 
 @pytest.mark.parametrize("name", ["surface", "clustered"])
@@ -377,3 +479,47 @@ def test_large_clouds_match_ckdtree(kind, k):
     ref_d, ref_i = ref_d.reshape(n, k), ref_i.reshape(n, k)
     np.testing.assert_allclose(np.asarray(dist), ref_d, rtol=1e-5, atol=1e-6)
     assert (np.asarray(idx) == ref_i).mean() > 0.9999  # the rest: float ties within 1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("splat", ["donut", "kacytran"])
+def test_trained_splat_means_match_ckdtree(splat):
+    """Real 3DGS means: dense cores, sparse floaters (every tier of the search is exercised)."""
+    from conftest import SPLATS, require_data
+    from splatreg.io import load_ply
+
+    a = np.asarray(load_ply(require_data(SPLATS[splat])).means, F32)
+    rng = np.random.default_rng(2)
+    q = a[rng.integers(0, len(a), 5000)] + 0.01 * a.std(0) * rng.standard_normal((5000, 3))
+    q = q.astype(F32)
+    index = build_index(jnp.asarray(a))
+    tree = cKDTree(a.astype(np.float64))
+    for k in (1, 16):
+        idx, dist = index.knn(jnp.asarray(q), k)
+        ref_d, ref_i = tree.query(q.astype(np.float64), k)
+        np.testing.assert_allclose(np.asarray(dist), ref_d.reshape(len(q), k), rtol=1e-5, atol=1e-6)
+        # trained splats hold exact duplicate means: compare indices up to ties
+        got = np.linalg.norm(a[np.asarray(idx)].astype(np.float64) - q[:, None], axis=-1)
+        np.testing.assert_allclose(got, ref_d.reshape(len(q), k), rtol=1e-5, atol=1e-6)
+        assert all(len(set(r.tolist())) == k for r in np.asarray(idx))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["rot10", "rot30", "offset"])
+def test_large_off_surface_match_ckdtree(kind):
+    """20k anchors, 20k queries off the surface (the solver's first iterations)."""
+    rng = np.random.default_rng(12)
+    n = 20000
+    a = torus(n, rng).astype(F32)
+    q = torus(n, rng).astype(F32)
+    diag = float(np.linalg.norm(a.max(0) - a.min(0)))
+    q = (q + 0.05 * diag / np.sqrt(3)).astype(F32) if kind == "offset" else _rotate(
+        q, {"rot10": 10, "rot30": 30}[kind])
+    index = build_index(jnp.asarray(a))
+    tree = cKDTree(a.astype(np.float64))
+    for k in (1, 16):
+        idx, dist = index.knn(jnp.asarray(q), k)
+        ref_d, ref_i = tree.query(q.astype(np.float64), k)
+        ref_d, ref_i = ref_d.reshape(n, k), ref_i.reshape(n, k)
+        np.testing.assert_allclose(np.asarray(dist), ref_d, rtol=1e-5, atol=1e-6)
+        assert (np.asarray(idx) == ref_i).mean() > 0.9999  # the rest: float ties within 1e-6

@@ -158,7 +158,7 @@ def radius_neighbours(points, radius: float, *, max_nn: int | None = None, index
         ``None`` keeps all (a pure radius search).
       index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over ``points``
         (padded rows masked there are never neighbours). ``None`` builds one whose cell is
-        ``radius / 3``, which serves the query by the index's exact chunked scan.
+        ``radius``, so the index's grid serves the (exact) query from 3 cells a side.
       pad_to: the table width ``K`` is rounded up to a multiple of this (fewer compiles).
 
     Returns ``(idx, mask)``: ``(M, K)`` int32 neighbour indices (nearest first, padding points
@@ -171,7 +171,7 @@ def radius_neighbours(points, radius: float, *, max_nn: int | None = None, index
     if not radius > 0:
         raise ValueError(f"radius: expected > 0, got {radius!r}")
     if index is None:
-        index = build_index(jnp.asarray(pts), cell=float(radius) / 3.0)
+        index = build_index(jnp.asarray(pts), cell=float(radius))
     qi, ai = (np.asarray(a, np.int64) for a in index.radius(jnp.asarray(pts), float(radius)))
     if qi.size and (qi.max() >= m or ai.max() >= m or qi.min() < 0 or ai.min() < 0):
         raise RuntimeError("radius_neighbours: the spatial index returned out-of-range pairs")
