@@ -176,11 +176,9 @@ def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = Tru
     # then the padded rows move onto a real keypoint: masked everywhere (never a neighbour,
     # never a match) and cheap as queries
     pts = jnp.asarray(np.concatenate([kp, np.repeat(kp[:1], b - m, 0)]).astype(dtype))
-    # The FPFH radius search goes through the index; a cell of radius / 3 keeps that query on
-    # the index's exact chunked scan (O(M^2), cheap at keypoint counts): its grid-served path
-    # returned wrong pairs on padded keypoint clouds when this was written.
-    cloud = Cloud(pts, normals, valid, build_index(pts, cell=_FPFH_RADIUS * voxel / 3.0,
-                                                   mask=valid))
+    # The FPFH radius search goes through the index, served from its grid with a cell of one
+    # radius (tested exact against brute force on padded, masked keypoint clouds).
+    cloud = Cloud(pts, normals, valid, build_index(pts, cell=_FPFH_RADIUS * voxel, mask=valid))
     return _Keys(cloud, _fpfh_padded(cloud, m, voxel) if describe else None, m)
 
 
