@@ -8,8 +8,8 @@ Grids (each source randomly rotated about its ground truth):
 * ``bunny``: Stanford bunny scan pairs (ground truth from bun.conf).
 
 Methods: ``fast`` (FPFH + batched RANSAC + keypoint polish, the seed), ``fast+LM``
-(``register(init="fast", residuals=[ICP(point_to_plane=True)])``: the seed polished by the LM on
-an explicit point-to-plane ICP residual, which is much cheaper than the default residual set),
+(``register(init="fast", residuals=[ICP(point_to_plane=True, max_correspondence_distance=1.5
+voxel)])``: the seed polished by the LM on point-to-plane ICP capped like the Open3D peer's),
 ``features`` (the partial-overlap registrar; a flagged ambiguous result counts as "flagged",
 never as a success), ``robust`` (Open3D seed + overlap-aware refine) and Open3D's
 ``registration_ransac_based_on_feature_matching`` + point-to-plane ICP (with_scaling on Sim(3)
@@ -83,13 +83,16 @@ def _as_gaussians(x):
                      np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
 
 
-def _fast_lm(tgt, src, transform):
+def _fast_lm(tgt, src, transform, voxel=None):
+    """register(init="fast") + the LM on point-to-plane ICP, its correspondences capped at the
+    same 1.5 voxels as the Open3D peer's ICP (partial-overlap scans need the cap)."""
     from splatreg.api import register
     from splatreg.residuals.icp import ICP
 
     tgt, src = _as_gaussians(tgt), _as_gaussians(src)
+    cap = None if voxel is None else 1.5 * voxel
     res = register(tgt, src, init="fast", transform=transform,
-                   residuals=[ICP(point_to_plane=True)])
+                   residuals=[ICP(point_to_plane=True, max_correspondence_distance=cap)])
     return np.asarray(res.T), {}
 
 
@@ -151,6 +154,8 @@ def _call(m, tgt, src, transform, voxel):
         return _o3d_register(_means(tgt) if hasattr(tgt, "means") else tgt,
                              _means(src) if hasattr(src, "means") else src,
                              voxel, transform == "sim3"), {}
+    if m == "fast+LM":
+        return _fast_lm(tgt, src, transform, voxel)
     return METHODS[m](tgt, src, transform)
 
 
@@ -171,6 +176,8 @@ def _run_cell(name, tgt, src, T_gt, transform, methods, deg, rows, first):
             times.append(time.perf_counter() - t0)
         if m == "fast" and "feature" in info:
             voxel = info["feature"]["voxel"]
+        if not np.isfinite(np.asarray(T)).all():  # a failed cell, reported (never ours so far)
+            T, status = np.eye(4), "error: non-finite transform returned"
         e = pose_error(T, T_gt)
         ok = e["rot_deg"] < deg and e["scale_err"] < 0.01
         flagged = bool(info.get("ambiguous", False))
@@ -200,6 +207,8 @@ def main():
     ap.add_argument("--n", type=int, default=None, help="points per synthetic cloud (20000)")
     ap.add_argument("--deg", type=float, default=2.0, help="success threshold in degrees")
     ap.add_argument("--no-lm", action="store_true", help="skip the fast+LM column")
+    ap.add_argument("--grids", default="rotation,partial,bunny",
+                    help="comma-separated subset of rotation, partial, bunny")
     args = ap.parse_args()
     n = args.n or (8000 if args.quick else 20000)
     methods = ["fast", "fast+LM", "features", "robust", "open3d"]
@@ -207,9 +216,9 @@ def main():
         methods.remove("fast+LM")
     rows, first = [], {}
     rng = np.random.default_rng(0)
-    grids = [("rotation", _synthetic("rotation", n, args.quick)),
-             ("partial", _synthetic("partial", n, args.quick))]
-    if (DATA / "bun.conf").exists():
+    want = set(args.grids.split(","))
+    grids = [(g, _synthetic(g, n, args.quick)) for g in ("rotation", "partial") if g in want]
+    if "bunny" in want and (DATA / "bun.conf").exists():
         grids.append(("bunny", _bunny_pairs(2 if args.quick else 4, rng)))
     for grid, cells in grids:
         for name, tgt, src, T_gt, tr in cells:
