@@ -21,7 +21,8 @@ import numpy as np
 
 from splatreg.core.types import Frame, Gaussians
 
-__all__ = ["Normalizer", "make_normalizer", "bucket_size", "pad_gaussians", "rescale_residual"]
+__all__ = ["Normalizer", "make_normalizer", "target_frame", "source_centroid", "bucket_size",
+           "pad_gaussians", "rescale_residual"]
 
 
 class Normalizer(NamedTuple):
@@ -55,15 +56,26 @@ def _points(x) -> np.ndarray | None:
 
 def make_normalizer(target, source) -> Normalizer:
     """Centroids of both clouds and the target's RMS radius (1 for degenerate / absent clouds)."""
-    pt, ps = _points(target), _points(source)
+    c_t, L = target_frame(target)
+    return Normalizer(c_t, source_centroid(source, c_t), L)
+
+
+def target_frame(target) -> tuple[np.ndarray, float]:
+    """``(c_t, L)``: the target's centroid and its RMS radius rounded to a power of two."""
+    pt = _points(target)
     c_t = pt.mean(0) if pt is not None and len(pt) else np.zeros(3)
-    c_s = ps.mean(0) if ps is not None and len(ps) else c_t
     L = float(np.sqrt(np.mean(np.sum((pt - c_t) ** 2, -1)))) if pt is not None and len(pt) else 1.0
     if not np.isfinite(L) or L <= 0:
         L = 1.0
     # a power of two: exact in floating point, and similar clouds get the same L, so rescaled
     # length parameters (static residual config) stay identical and reuse one compiled solve
-    return Normalizer(c_t, c_s, float(2.0 ** np.round(np.log2(L))))
+    return c_t, float(2.0 ** np.round(np.log2(L)))
+
+
+def source_centroid(source, c_t) -> np.ndarray:
+    """The source's centroid (``c_t`` when it has no points)."""
+    ps = _points(source)
+    return ps.mean(0) if ps is not None and len(ps) else np.asarray(c_t)
 
 
 def normalize(x, c, L):
@@ -112,15 +124,19 @@ def pad_gaussians(g: Gaussians, size: int):
 
 
 _LENGTH_FIELDS = {"ICP": ("max_correspondence_distance",), "SDF": ("sigma",)}
+_LENGTH_ROWS = ("ICP", "SDF")  # residuals whose rows are lengths (a fixed robust scale is one)
 
 
 def rescale_residual(r, norm: Normalizer):
     """A copy of residual ``r`` expressed in the normalised frames.
 
     Length-valued fields (``ICP.max_correspondence_distance``, ``SDF.sigma`` and any field a
-    user residual lists in a ``length_fields`` class attribute) are divided by ``L``; a ``Prior``'s
-    reference pose is conjugated into the normalised frames and its translation sigmas divided
-    by ``L``.
+    user residual lists in a ``length_fields`` class attribute) are divided by ``L``. So is a
+    fixed robust scale (``Huber(scale)``, ``("cauchy", scale)``) of a residual whose rows are
+    lengths: ``ICP``, ``SDF``, and a user residual that lists ``"robust"`` in ``length_fields``
+    (an adaptive kernel, ``scale=None``, needs nothing). A ``Prior``'s reference pose is
+    conjugated into the normalised frames and its translation sigmas divided by ``L``; its rows
+    are dimensionless, so its robust scale is kept.
     """
     from splatreg.residuals.prior import Prior
 
@@ -129,8 +145,23 @@ def rescale_residual(r, norm: Normalizer):
         sig[:3] /= norm.L
         return _with_fields(r, T0=norm.to_normalized(r.T0), sigmas=sig)
     fields = _LENGTH_FIELDS.get(type(r).__name__, ()) + tuple(getattr(type(r), "length_fields", ()))
-    changes = {n: float(getattr(r, n)) / norm.L for n in fields if getattr(r, n, None) is not None}
+    changes = {n: float(getattr(r, n)) / norm.L for n in fields
+               if n != "robust" and getattr(r, n, None) is not None}
+    if type(r).__name__ in _LENGTH_ROWS or "robust" in fields:
+        robust = _rescaled_robust(getattr(r, "robust", None), norm.L)
+        if robust is not None:
+            changes["robust"] = robust
     return _with_fields(r, **changes) if changes else r
+
+
+def _rescaled_robust(spec, L: float):
+    """A fixed-scale robust kernel with its scale divided by ``L`` (``None``: nothing to do)."""
+    from splatreg.residuals.base import resolve_robust
+
+    kernel = resolve_robust(spec)
+    if kernel is None or kernel.scale is None:
+        return None
+    return _with_fields(kernel, scale=float(np.asarray(kernel.scale)) / L)
 
 
 def _with_fields(obj, **changes):

@@ -23,9 +23,9 @@ __all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_
 log = logging.getLogger("splatreg")
 
 _INITS = ("fast", "global", "features", "robust", "learned")
-# The default SDF term reads each query's nearest anchors within 3 kernel radii (through the
-# spatial index): the exact truncated proxy, O(N k) per iteration instead of O(N M). Beyond
-# 3 sigma a kernel weight is < 1.2% of its peak.
+# The default SDF term reads the anchors within 3 kernel radii among the 16-NN list of each
+# query's nearest anchor (SDF neighbours="graph"): O(N k) per iteration instead of O(N M), one
+# nearest-neighbour search per query. Beyond 3 sigma a kernel weight is < 1.2% of its peak.
 _DEFAULT_TRUNC_SIGMAS = 3.0
 _DEFAULT_SDF_K = 16  # nearest anchors per query, then cut at 3 sigma (the documented semantics)
 
@@ -42,14 +42,16 @@ def default_residuals(target: Gaussians, q: QualityConfig):
 
     ``sigma`` is in the caller's units (~2x the target's median Gaussian scale), ``n_points``
     comes from the quality policy, and the SDF is truncated at ``3 sigma`` (see
-    ``_DEFAULT_TRUNC_SIGMAS``) so the default solve stays O(N k).
+    ``_DEFAULT_TRUNC_SIGMAS``) over the 16-NN list of each query's nearest anchor
+    (``neighbours="graph"``), so the default solve stays O(N k) with one nearest-neighbour
+    search per term and sample.
     """
     from splatreg.residuals import ICP, SDF
 
     # sigma=None: derived inside the prepared state (a traced value, so targets with different
     # scales share one compiled solve)
     sdf = SDF(sigma=None, weight=0.3, n_points=q.n_points, trunc_sigmas=_DEFAULT_TRUNC_SIGMAS,
-              knn=_DEFAULT_SDF_K)
+              knn=_DEFAULT_SDF_K, neighbours="graph")
     return [ICP(point_to_plane=False, weight=1.0, n_points=q.n_points), sdf]
 
 
@@ -58,8 +60,8 @@ def _check_choice(value, name, choices):
         raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
 
 
-def _validate_pair(target, source, residuals):
-    if residuals is None or isinstance(target, Gaussians):
+def _validate_pair(target, source, residuals, check_target=True):
+    if check_target and (residuals is None or isinstance(target, Gaussians)):
         validate_gaussians(target, "target", require_nonempty=residuals is None)
     if isinstance(source, Gaussians):
         validate_gaussians(source, "source", require_nonempty=True)
@@ -123,26 +125,44 @@ def _feature_init(init, tn, sn, transform):
                                        "init_s": time.perf_counter() - t0}
 
 
-def _prepare_pair(target, source, norm):
-    """Normalised, bucket-padded target / source and their masks."""
-    tn = cond.normalize(target, norm.c_t, norm.L)
-    sn = cond.normalize(source, norm.c_s, norm.L)
-    tmask = smask = None
-    if isinstance(tn, Gaussians):
-        tn, tmask = cond.pad_gaussians(tn, cond.bucket_size(len(tn)))
-    if isinstance(sn, Gaussians):
-        sn, smask = cond.pad_gaussians(sn, cond.bucket_size(len(sn)))
-    return tn, sn, tmask, smask
+def _prepare_side(x, c, L):
+    """Normalised, bucket-padded copy of one cloud and its mask (``None`` unless Gaussians)."""
+    xn = cond.normalize(x, c, L)
+    if isinstance(xn, Gaussians):
+        return cond.pad_gaussians(xn, cond.bucket_size(len(xn)))
+    return xn, None
 
 
-def _solve(residuals, target, source, Tn0, norm, *, transform, backend, max_iters, q):
+class _TargetState:
+    """A target prepared once for many solves (:class:`Tracker`): its normalised, padded copy
+    (so residuals see the same objects every frame) and the cache of its prepared work."""
+
+    def __init__(self, target):
+        from splatreg.residuals.base import TargetCache
+
+        self.c_t, self.L = cond.target_frame(target)
+        self.tn, self.tmask = _prepare_side(target, self.c_t, self.L)
+        self.cache = TargetCache()
+
+
+def _solve(residuals, target, source, Tn0, norm, *, transform, backend, max_iters, q,
+           tstate=None, warm=False):
+    from splatreg.residuals.base import target_cache_scope
     from splatreg.solvers import solve
 
-    tn, sn, tmask, smask = _prepare_pair(target, source, norm)
+    if tstate is None:
+        tn, tmask = _prepare_side(target, norm.c_t, norm.L)
+    else:
+        tn, tmask = tstate.tn, tstate.tmask
+    sn, smask = _prepare_side(source, norm.c_s, norm.L)
     scaled = [cond.rescale_residual(r, norm) for r in residuals]
     dt = jnp.asarray(tn.means if isinstance(tn, Gaussians) else np.zeros(1, np.float32)).dtype
-    Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform, backend=backend,
-                     max_iters=max_iters, quality=q, target_mask=tmask, source_mask=smask)
+    # from a cold start the builtin LM first solves on a strided source sample (coarse to fine)
+    options = {"coarse": "auto"} if backend == "builtin" and not warm else {}
+    with target_cache_scope(None if tstate is None else tstate.cache):
+        Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform,
+                         backend=backend, max_iters=max_iters, quality=q, target_mask=tmask,
+                         source_mask=smask, **options)
     return np.asarray(Tn, np.float64), info
 
 
@@ -182,20 +202,39 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     overlap). ``refine="photometric"`` runs the opt-in photometric stage afterwards.
 
     The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
-    and unusual units are handled and similar sizes reuse one compiled program.
+    and unusual units are handled and similar sizes reuse one compiled program. With the builtin
+    backend and 16k or more source samples it runs coarse to fine (a strided sample of >= 2048
+    rows first, then every row: ``info["coarse_iters"]`` / ``info["coarse_stride"]``);
+    ``info["n_iters"]`` counts the full-size iterations. Fixed robust scales and length
+    fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled with the clouds).
 
     Raises:
         ValueError: bad inputs, ``transform``, ``init``, ``quality``, ``backend`` or ``max_iters``.
         NotImplementedError: ``backend="gtsam"``.
     """
+    return _register(target, source, residuals=residuals, init=init, transform=transform,
+                     backend=backend, max_iters=max_iters, quality=quality, refine=refine,
+                     refine_kwargs=refine_kwargs)
+
+
+def _register(target, source, *, residuals, init, transform, backend="builtin", max_iters,
+              quality, refine=None, refine_kwargs=None, tstate=None, warm=False):
+    """:func:`register`; ``tstate`` (a :class:`_TargetState`, target already validated) reuses
+    a prepared target, ``warm`` marks a warm start (no coarse stage)."""
     t0 = time.perf_counter()
     _check_choice(transform, "transform", ("se3", "sim3"))
     if refine is not None:
         _check_choice(refine, "refine", ("photometric",))
-    _validate_pair(target, source, residuals)
+        from splatreg.residuals.photometric import validate_refine_inputs
+
+        validate_refine_inputs(target, source, refine_kwargs)  # fail before the solve
+    _validate_pair(target, source, residuals, check_target=tstate is None)
     q = quality if isinstance(quality, QualityConfig) else resolve_quality(
         quality, target_anchors=_count(target), source_anchors=_count(source))
-    norm = cond.make_normalizer(target, source)
+    if tstate is None:
+        norm = cond.make_normalizer(target, source)
+    else:
+        norm = cond.Normalizer(tstate.c_t, cond.source_centroid(source, tstate.c_t), tstate.L)
     Tn0, extra = _initial_pose(init, target, source, transform, norm, q)
     direct = isinstance(init, str) and init in ("features", "robust", "learned") and residuals is None
     if direct:
@@ -203,7 +242,7 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     else:
         res_list = residuals if residuals is not None else default_residuals(target, q)
         Tn, info = _solve(res_list, target, source, Tn0, norm, transform=transform,
-                          backend=backend, max_iters=max_iters, q=q)
+                          backend=backend, max_iters=max_iters, q=q, tstate=tstate, warm=warm)
         res = _package(norm.from_normalized(Tn), info, norm, transform, q, extra)
     if refine is not None:
         res = _refine(res, target, source, transform, q, refine_kwargs)
@@ -289,9 +328,12 @@ def _match_log_scales(g: Gaussians, log_scales: bool) -> Gaussians:
 class Tracker:
     """Stateful pose tracker: fixed target + residuals, warm-started across frames.
 
-    Each :meth:`track` seeds the LM with the previous pose. JAX note: the tracker holds Python
-    state (the last pose); the per-frame solve itself is the same pure compiled function
-    :func:`register` uses, so frames of similar size reuse one compiled program.
+    Each :meth:`track` seeds the LM with the previous pose. The target is normalised, padded
+    and prepared once: its spatial index, normals and neighbour lists are built on the first
+    frame and reused by every later one (``tracker.target_cache`` counts the hits). JAX note:
+    the tracker holds Python state (the last pose, the prepared target); the per-frame solve
+    itself is the same pure compiled function :func:`register` uses, so frames of similar size
+    reuse one compiled program.
     """
 
     def __init__(self, target, residuals, *, transform="se3", max_iters=None, init=None,
@@ -309,6 +351,12 @@ class Tracker:
             quality, target_anchors=_count(target))
         self._init = None if init is None else np.asarray(validate_transform(np.asarray(init, np.float64), "init"))
         self._pose = None
+        self._tstate = _TargetState(target)
+
+    @property
+    def target_cache(self):
+        """The :class:`~splatreg.residuals.base.TargetCache` of the prepared target."""
+        return self._tstate.cache
 
     @property
     def pose(self):
@@ -323,8 +371,9 @@ class Tracker:
     def track(self, source_or_frame):
         """Estimate the pose of a new source (Gaussians or Frame), warm-started."""
         start = self._pose if self._pose is not None else self._init
-        res = register(self.target, source_or_frame, residuals=self.residuals, init=start,
-                       transform=self.transform, max_iters=self.max_iters, quality=self.quality)
+        res = _register(self.target, source_or_frame, residuals=self.residuals, init=start,
+                        transform=self.transform, max_iters=self.max_iters, quality=self.quality,
+                        tstate=self._tstate, warm=self._pose is not None)
         self._pose = np.asarray(res.T)
         return res
 
@@ -344,9 +393,9 @@ def track(target, source, init, *, residuals=None, transform="se3", max_iters=4,
     if residuals is None:
         validate_gaussians(target, "target")
         residuals = [ICP(weight=1.0), SDF(sigma=None, weight=0.3, trunc_sigmas=trunc_sigmas,
-                                          knn=_DEFAULT_SDF_K)]
-    return register(target, source, residuals=residuals, init=init, transform=transform,
-                    max_iters=max_iters, quality=quality)
+                                          knn=_DEFAULT_SDF_K, neighbours="graph")]
+    return _register(target, source, residuals=residuals, init=init, transform=transform,
+                     max_iters=max_iters, quality=quality, warm=True)
 
 
 def _torch_methods():

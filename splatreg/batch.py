@@ -1,28 +1,30 @@
-"""Many pairs, one compiled solve: :func:`register_batch` and its pure core :func:`lm_solve_batch`.
+"""Many pairs, one compiled program: :func:`register_batch` and its pure cores.
 
-:func:`register_batch` registers ``sources[i]`` onto ``targets[i]`` for every ``i`` with **one**
-``vmap``-ed, compiled Levenberg-Marquardt over stacked, padded pairs:
+:func:`register_batch` registers ``sources[i]`` onto ``targets[i]`` for every ``i``:
 
-1. every pair is re-centred on its own centroids and divided by **one shared length** ``L`` (the
-   median of the targets' RMS radii), so identical residual configs stay identical after
-   rescaling (a residual's length fields are static configuration, and stacking needs equal
-   static configuration);
-2. every target is padded (with a mask) to the largest target bucket of the batch, every source
-   to the largest source bucket, and each pair's objective is prepared
-   (:func:`splatreg.solvers.base.prepare_objective`: spatial index, normals, samples) -- one
-   compiled preparation program reused by every pair;
-3. the prepared objectives are stacked on a leading ``pairs`` axis, the batch is padded to a
-   multiple of the device count and laid out with ``NamedSharding(Mesh(devices, ("pairs",)),
-   P("pairs"))``, and :func:`lm_solve_batch` runs once; ``jit`` follows the input sharding, so
-   each device solves its share of the pairs;
-4. each pose is mapped back to its pair's caller frames and packaged like
+1. **host**: validation, quality, each pair's own conditioning (centroids and power-of-two
+   length ``L``, as :func:`splatreg.register`; one shared ``L`` only when the pairs' rescaled
+   residual configs would otherwise differ), the init, and every cloud padded (with a mask) to
+   the largest target / source bucket of the batch, stacked on a leading ``pairs`` axis;
+2. **device**: one compiled program. The batch is split across ``devices`` with
+   ``jax.shard_map`` over a one-axis ``Mesh(devices, ("pairs",))``; each device runs
+   ``lax.map`` over its share, and each map step prepares that pair's objective (spatial index,
+   samples) and runs the builtin LM to its own convergence. No ``vmap``: a vmapped
+   ``while_loop`` runs every pair to the batch's largest trip count and vmapped data-dependent
+   searches lose their early exits; ``lax.map`` keeps each pair's solve exactly as
+   :func:`splatreg.register` runs it, minus the per-pair Python, dispatch and transfers;
+3. **host**: each pose mapped back to its pair's caller frames and packaged like
    :func:`splatreg.register` packages it.
 
-:func:`lm_solve_batch` is the JAX-native part (re-exported as
-``splatreg.functional.register_batch``): a pure function of stacked objectives that a user can call
-inside their own ``jit``. Under ``vmap`` the ``while_loop`` runs until the slowest pair stops;
-finished pairs are frozen (their carry is selected, not updated), so every pair's result equals its
-own unbatched solve.
+``search="tiled"`` (default) gives the plain ``ICP`` terms the exact kd-tile nearest-neighbour
+search (:mod:`splatreg._batch_icp`); ``search="index"`` keeps the voxel-hash index. Residual
+sets whose preparation needs host values (point-to-plane / SDF normal estimation) are prepared
+pair by pair on the host, stacked, and solved by the same mapped, sharded LM.
+
+Pure cores (jit-able, usable inside a user's ``jit``): :func:`register_batch_fn` (re-exported
+as ``splatreg.functional.register_batch``: stacked point arrays in, stacked
+:class:`~splatreg.solvers.lm.LMResult` out) and :func:`lm_solve_batch` (stacked prepared
+objectives in).
 """
 
 from __future__ import annotations
@@ -33,24 +35,75 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from splatreg import _conditioning as cond
+from splatreg._batch_icp import plain_residuals, with_tiled_search
 from splatreg.core.types import Gaussians, validate_gaussians, validate_transform
 from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.solvers import lm as _lm
 from splatreg.solvers.base import Objective, prepare_objective, prepared_dtype
 from splatreg.solvers.lm import LMParams, LMResult, _check_max_iters, lm_info, lm_params, lm_solve
 
-__all__ = ["register_batch", "lm_solve_batch", "stack_objectives", "unstack", "shard_batch"]
+__all__ = ["register_batch", "register_batch_fn", "lm_solve_batch", "stack_objectives",
+           "unstack", "shard_batch", "pairs_mesh"]
 
 _BATCH_INITS = ("global",)
+_SEARCHES = ("tiled", "index")
+_AXIS = "pairs"
 
 
-# --------------------------------------------------------------------------- pure core
+# --------------------------------------------------------------------------- mapping
+
+
+def pairs_mesh(devices=None) -> Mesh:
+    """A one-axis ``Mesh(devices, ("pairs",))`` (``None`` = ``jax.local_devices()``)."""
+    return Mesh(np.asarray(_resolve_devices(devices)), (_AXIS,))
+
+
+def _map_pairs(fn, mapped, shared, mesh: Mesh | None, vectorize: bool):
+    """``fn(mapped[i], shared)`` for every ``i`` of the leading axis of the array pytree
+    ``mapped``: ``lax.map`` (``vectorize``: ``vmap``) on each device of ``mesh``, the leading
+    axis split across the mesh's single axis with ``shard_map`` (``None``: no sharding)."""
+
+    def local(m, s):
+        if vectorize:
+            return jax.vmap(lambda x: fn(x, s))(m)
+        return lax.map(lambda x: fn(x, s), m)
+
+    if mesh is None:
+        return local(mapped, shared)
+    if len(mesh.axis_names) != 1:
+        raise ValueError(f"mesh: expected a one-axis Mesh, got axes {mesh.axis_names}")
+    n_dev = mesh.devices.size
+    for leaf in jax.tree_util.tree_leaves(mapped):
+        if leaf.shape[0] % n_dev:
+            raise ValueError(f"mesh: the batch ({leaf.shape[0]} pairs) must be a multiple of the "
+                             f"mesh size ({n_dev}); pad it")
+    ax = mesh.axis_names[0]
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(ax), P()), out_specs=P(ax),
+                         check_vma=False)(mapped, shared)
+
+
+# --------------------------------------------------------------------------- pure cores
+
+
+def _solve_one(objective: Objective, T0, params: LMParams, max_iters: int) -> LMResult:
+    """One pair's LM, as :func:`splatreg.register` runs it (coarse-to-fine when the builtin
+    LM's automatic stride asks for it)."""
+    stride_fn = getattr(_lm, "auto_coarse_stride", None)
+    stride = stride_fn(objective) if stride_fn is not None else 1
+    if stride > 1:
+        return _lm.lm_solve_coarse_to_fine(objective, T0, params, max_iters=max_iters,
+                                           stride=stride)[0]
+    return lm_solve(objective, T0, params, max_iters=max_iters)
 
 
 def lm_solve_batch(objectives: Objective, T0s, params: LMParams | None = None, *,
-                   max_iters: int = 50) -> LMResult:
-    """Pure batched LM: ``vmap`` of :func:`splatreg.solvers.lm.lm_solve` over a leading axis.
+                   max_iters: int = 50, mesh: Mesh | None = None,
+                   vectorize: bool = False) -> LMResult:
+    """Pure batched LM over stacked prepared objectives (leading axis ``B``).
 
     Args:
         objectives: an :class:`~splatreg.solvers.base.Objective` whose array leaves carry a
@@ -58,6 +111,11 @@ def lm_solve_batch(objectives: Objective, T0s, params: LMParams | None = None, *
         T0s: ``(B, 4, 4)`` initial poses (the objectives' dtype).
         params: shared :class:`~splatreg.solvers.lm.LMParams` (``None`` = defaults).
         max_iters: iteration cap (static).
+        mesh: optional one-axis :class:`jax.sharding.Mesh`: the pairs are split across its
+            devices (``B`` must be a multiple of its size).
+        vectorize: ``False`` (default): ``lax.map``, each pair runs to its own convergence;
+            ``True``: ``vmap`` (every pair's loop runs until the slowest stops; finished pairs
+            are frozen, so results are the same).
 
     Returns:
         an :class:`~splatreg.solvers.lm.LMResult` whose leaves have the leading axis ``B``.
@@ -65,11 +123,89 @@ def lm_solve_batch(objectives: Objective, T0s, params: LMParams | None = None, *
     """
     dtype = prepared_dtype(objectives)
     params = lm_params(dtype) if params is None else params
-    core = lambda o, t: lm_solve(o, t, params, max_iters=max_iters)  # noqa: E731
-    return eqx.filter_vmap(core)(objectives, jnp.asarray(T0s, dtype))
+    dyn, static = eqx.partition(objectives, eqx.is_array)
+
+    def one(x, p):
+        o, T0 = x
+        return _solve_one(eqx.combine(o, static), T0, p, max_iters)
+
+    return _map_pairs(one, (dyn, jnp.asarray(T0s, dtype)), params, mesh, vectorize)
 
 
+def register_batch_fn(target_points, source_points, T0s=None, *, target_mask=None,
+                      source_mask=None, residuals=None, transform: str = "se3",
+                      max_iters: int = 50, quality=None, params: LMParams | None = None,
+                      search: str = "tiled", mesh: Mesh | None = None,
+                      vectorize: bool = False) -> LMResult:
+    """Pure batched registration of stacked point clouds (``splatreg.functional.register_batch``).
+
+    Args:
+        target_points: ``(B, M, 3)`` float array; source_points: ``(B, N, 3)`` (same dtype).
+        T0s: ``(B, 4, 4)`` initial poses (``None`` = identities).
+        target_mask, source_mask: optional ``(B, M)`` / ``(B, N)`` bool validity masks (pad
+            unequal clouds to a common size and mark the padding ``False``).
+        residuals: residual configs shared by every pair (``None`` = ``(ICP(),)``); they must be
+            preparable under ``jit`` (the point-to-plane / SDF normal estimation is not: use
+            :func:`splatreg.register_batch`).
+        transform: ``"se3"`` or ``"sim3"``; max_iters: LM cap (static).
+        quality: a :class:`~splatreg.quality.QualityConfig` (``None`` = full quality).
+        params: :class:`~splatreg.solvers.lm.LMParams` (``None`` = defaults).
+        search: ``"tiled"`` (kd-tile nearest neighbours for plain ``ICP`` terms) or ``"index"``.
+        mesh: optional one-axis :class:`jax.sharding.Mesh` splitting the pairs across its devices
+            (``B`` a multiple of its size); vectorize: ``vmap`` instead of ``lax.map``.
+
+    Returns:
+        a stacked :class:`~splatreg.solvers.lm.LMResult` (``T`` ``(B, 4, 4)``, ...). Unlike
+        :func:`splatreg.register_batch` there is no validation, re-centring or bucket padding:
+        the clouds are solved in the frames given (centre and scale them yourself for large
+        offsets or unusual units).
+    """
+    from splatreg.residuals import ICP
+
+    _check_search(search)
+    res = tuple((ICP(),) if residuals is None else residuals)
+    res = with_tiled_search(res) if search == "tiled" else res
+    res_dyn, res_static = eqx.partition(res, eqx.is_array)
+    q = QualityConfig() if quality is None else quality
+    tp = jnp.asarray(target_points)
+    sp = jnp.asarray(source_points, tp.dtype)
+    B = tp.shape[0]
+    tm = jnp.ones(tp.shape[:2], bool) if target_mask is None else jnp.asarray(target_mask, bool)
+    sm = jnp.ones(sp.shape[:2], bool) if source_mask is None else jnp.asarray(source_mask, bool)
+    T0s = jnp.broadcast_to(jnp.eye(4, dtype=tp.dtype), (B, 4, 4)) if T0s is None else \
+        jnp.asarray(T0s, tp.dtype)
+    params = lm_params(tp.dtype) if params is None else params
+    res_dyn = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (B,) + jnp.shape(v)), res_dyn)
+    return _solve_arrays(res_static, q, transform, max_iters, params,
+                         (res_dyn, tp, sp, tm, sm, T0s), mesh, vectorize)
+
+
+def _solve_arrays(res_static, q, transform, max_iters, params, data, mesh, vectorize=False):
+    """Prepare + solve every pair of ``data = (residual arrays, targets, sources, tmasks,
+    smasks, T0s)``; each pair's residuals are ``eqx.combine(its arrays, res_static)``."""
+
+    def one(x, p):
+        r, t, s, a, b, T0 = x
+        obj = prepare_objective(eqx.combine(r, res_static), t, s, transform=transform, quality=q,
+                                target_mask=a, source_mask=b)[0]
+        return _solve_one(obj, T0, p, max_iters)
+
+    return _map_pairs(one, data, params, mesh, vectorize)
+
+
+def _split_residuals(per_pair):
+    """Per-pair residual tuples -> ``(stacked array leaves, shared static part)``."""
+    parts = [eqx.partition(tuple(r), eqx.is_array) for r in per_pair]
+    dyn = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]),
+                                 *[d for d, _ in parts])
+    return dyn, parts[0][1]
+
+
+_solve_arrays_jit = eqx.filter_jit(_solve_arrays)
 _lm_batch_jit = eqx.filter_jit(lm_solve_batch)
+
+
+# --------------------------------------------------------------------------- stacking helpers
 
 
 def stack_objectives(objectives) -> Objective:
@@ -103,14 +239,17 @@ def shard_batch(tree, devices):
 
     The leading axis must be a multiple of ``len(devices)``.
     """
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-
-    mesh = Mesh(np.asarray(devices), ("pairs",))
-    sharding = NamedSharding(mesh, P("pairs"))
+    sharding = NamedSharding(pairs_mesh(devices), P(_AXIS))
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
 
 # --------------------------------------------------------------------------- shell helpers
+
+
+def _check_search(search):
+    if search not in _SEARCHES:
+        raise ValueError(f"search: expected one of {', '.join(map(repr, _SEARCHES))}, "
+                         f"got {search!r}")
 
 
 def _check_pairs(targets, sources):
@@ -127,20 +266,33 @@ def _check_pairs(targets, sources):
     return targets, sources
 
 
-def _normalizers(targets, sources):
-    """Per-pair centroids with one shared length (median target RMS radius)."""
+def _resolve_devices(devices):
+    devices = jax.local_devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("devices: empty; pass None (all local devices) or a list of jax devices")
+    for i, d in enumerate(devices):
+        if not isinstance(d, jax.Device):
+            raise ValueError(f"devices[{i}]: expected a jax.Device, got {type(d).__name__}")
+    return devices
+
+
+def _normalizers(targets, sources, residuals):
+    """Each pair's own normaliser (as :func:`splatreg.register`), or one shared length (the
+    median of the pairs' ``L``) when the pairs' rescaled residual configs would differ (a
+    residual's length fields are static configuration; one program needs one config)."""
     norms = [cond.make_normalizer(t, s) for t, s in zip(targets, sources)]
+    configs = {_config_key(residuals, n) for n in norms}
+    if len(configs) <= 1:
+        return norms, False
     L = float(np.median([n.L for n in norms]))
-    return [cond.Normalizer(n.c_t, n.c_s, L) for n in norms]
+    return [cond.Normalizer(n.c_t, n.c_s, L) for n in norms], True
 
 
-def _default_residuals(targets, q):
-    """The :func:`splatreg.api.default_residuals` set, built from the target whose automatic SDF
-    width is the batch median (one shared config; stacking needs equal static fields)."""
-    from splatreg import api
-
-    sig = [api._auto_sdf_sigma(t) for t in targets]
-    return api.default_residuals(targets[int(np.argsort(sig)[len(sig) // 2])], q)
+def _config_key(residuals, norm):
+    """The static part of the rescaled residuals (array leaves may differ per pair: mapped)."""
+    scaled = [cond.rescale_residual(r, norm) for r in residuals]
+    leaves, treedef = jax.tree_util.tree_flatten(scaled)
+    return treedef, tuple(repr(v) for v in leaves if not eqx.is_array(v))
 
 
 def _initial_poses(init, targets, sources, norms, transform):
@@ -167,168 +319,166 @@ def _initial_poses(init, targets, sources, norms, transform):
     return [n.to_normalized(T) for n, T in zip(norms, T0)], [{"init": "matrix"}] * B
 
 
-def _prepare_all(residuals, targets, sources, norms, transform, q):
-    """Normalise and bucket-pad every pair, then prepare all objectives in one vmapped, compiled
-    call; a per-pair loop (one compiled program per residual, reused) when a ``Prior``'s pose
-    differs per pair, the splats' layouts differ, or a residual's ``prepare`` needs concrete
-    values (the point-to-plane / SDF normal estimation does)."""
+def _stack_pairs(targets, sources, norms, extra: int):
+    """Normalised copies padded to the batch's largest buckets (host numpy, geometry fields
+    only), plus ``extra`` repeats of pair 0 so the batch divides across the devices."""
     nt = max(cond.bucket_size(len(t)) for t in targets)
     ns = max(cond.bucket_size(len(s)) for s in sources)
     tg, sg, tm, sm = [], [], [], []
+    # one scale convention per side (a static field): linear when the batch mixes them
+    lin_t = len({t.log_scales for t in targets}) > 1
+    lin_s = len({s.log_scales for s in sources}) > 1
     for t, s, n in zip(targets, sources, norms):
-        a, am = cond.pad_gaussians(cond.normalize(t, n.c_t, n.L), nt)
-        b, bm = cond.pad_gaussians(cond.normalize(s, n.c_s, n.L), ns)
-        tg.append(_geometry_only(a))
-        sg.append(_geometry_only(b))
-        tm.append(am)
-        sm.append(bm)
-    scaled = tuple(cond.rescale_residual(r, norms[0]) for r in residuals)
-    same = all(jax.tree_util.tree_structure(g) == jax.tree_util.tree_structure(tg[0]) for g in tg)
-    same &= all(jax.tree_util.tree_structure(g) == jax.tree_util.tree_structure(sg[0]) for g in sg)
-    key = (scaled, q, transform)
-    if not (_has_prior(residuals) or not same or _unbatchable(key)):
-        try:
-            stacked = _prepare_batched(scaled, q, transform, _stack(tg), _stack(sg),
-                                       jnp.stack(tm), jnp.stack(sm))
-            # residual configs and weights are shared: pair 0 stands in for every pair's info
-            return [unstack(stacked, 0)] * len(targets), stacked
-        except _HOST_ONLY:  # a residual's prepare needs concrete values (host-side numpy)
-            try:
-                _NOT_VMAPPABLE.add(key)
-            except TypeError:
-                pass
-    return [prepare_objective([cond.rescale_residual(r, n) for r in residuals], a, b,
-                                  transform=transform, quality=q, target_mask=am,
-                                  source_mask=bm)[0]
-                for a, b, am, bm, n in zip(tg, sg, tm, sm, norms)], None
+        for g, c, size, gs, ms, lin in ((t, n.c_t, nt, tg, tm, lin_t),
+                                        (s, n.c_s, ns, sg, sm, lin_s)):
+            padded, mask = _pad_host(cond.normalize(g, c, n.L), size, lin)
+            gs.append(padded)
+            ms.append(mask)
+    tg, sg, tm, sm = (xs + xs[:1] * extra for xs in (tg, sg, tm, sm))
+    stack = lambda gs: jax.tree_util.tree_map(lambda *v: np.stack(v), *gs)  # noqa: E731
+    return stack(tg), stack(sg), np.stack(tm), np.stack(sm)
+
+
+def _pad_host(g: Gaussians, size: int, linear: bool = False):
+    """``g``'s geometry (means, quats, scales, opacities) padded to ``size`` rows by repeating
+    row 0, as numpy, and the validity mask (what :func:`splatreg._conditioning.pad_gaussians`
+    does, without the device transfer); ``linear`` stores log-scales as linear scales."""
+    n = len(g)
+    idx = np.concatenate([np.arange(n), np.zeros(size - n, int)])
+    mask = np.arange(size) < n
+    pad = lambda a: np.asarray(a)[idx]  # noqa: E731
+    scales, log = pad(g.scales), g.log_scales
+    if linear and log:
+        scales, log = np.exp(scales), False
+    return Gaussians(means=pad(g.means), quats=pad(g.quats), scales=scales,
+                     opacities=pad(g.opacities), colors=None, log_scales=log,
+                     extras=None), mask
 
 
 _HOST_ONLY = (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
               jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError)
-_NOT_VMAPPABLE: set = set()  # residual configs whose prepare cannot be traced (loop instead)
+_HOST_PREPARED: set = set()  # residual configs whose prepare needs concrete values
 
 
-def _unbatchable(key) -> bool:
+def _remember_host_only(key) -> bool:
     try:
-        return key in _NOT_VMAPPABLE
+        return key in _HOST_PREPARED
     except TypeError:  # an unhashable user config: just try
         return False
 
 
-def _stack(xs):
-    return jax.tree_util.tree_map(lambda *v: jnp.stack(v), *xs)
+def _solve_batch(res_static, q, transform, iters, params, data, mesh):
+    """The compiled, mapped, sharded solve; host-prepared objectives when a residual's
+    ``prepare`` cannot be traced. Returns ``(stacked LMResult, path)``."""
+    key = (res_static, q, transform)
+    if not _remember_host_only(key):
+        try:
+            return _solve_arrays_jit(res_static, q, transform, iters, params, data,
+                                     mesh), "traced"
+        except _HOST_ONLY:
+            try:
+                _HOST_PREPARED.add(key)
+            except TypeError:
+                pass
+    res_dyn, tg, sg, tm, sm, T0s = data
+    objs = [prepare_objective(eqx.combine(unstack(res_dyn, i), res_static), unstack(tg, i),
+                              unstack(sg, i), transform=transform, quality=q,
+                              target_mask=tm[i], source_mask=sm[i])[0]
+            for i in range(T0s.shape[0])]
+    return _lm_batch_jit(stack_objectives(objs), T0s, params, max_iters=iters,
+                         mesh=mesh), "host-prepared"
 
 
-def _geometry_only(g: Gaussians) -> Gaussians:
-    """The fields the solve residuals read (colours and extras dropped, arrays as jax)."""
+def _as_jax(g: Gaussians) -> Gaussians:
     return Gaussians(means=jnp.asarray(g.means), quats=jnp.asarray(g.quats),
                      scales=jnp.asarray(g.scales), opacities=jnp.asarray(g.opacities),
                      colors=None, log_scales=g.log_scales, extras=None)
-
-
-@eqx.filter_jit
-def _prepare_batched(residuals, q, transform, targets, sources, tmasks, smasks):
-    def one(t, s, a, b):
-        return prepare_objective(residuals, t, s, transform=transform, quality=q,
-                                 target_mask=a, source_mask=b)[0]
-
-    return eqx.filter_vmap(one)(targets, sources, tmasks, smasks)
-
-
-def _has_prior(residuals):
-    from splatreg.residuals.prior import Prior
-
-    return any(isinstance(r, Prior) for r in residuals)
-
-
-def _resolve_devices(devices):
-    devices = jax.local_devices() if devices is None else list(devices)
-    if not devices:
-        raise ValueError("devices: empty; pass None (all local devices) or a list of jax devices")
-    for i, d in enumerate(devices):
-        if not isinstance(d, jax.Device):
-            raise ValueError(f"devices[{i}]: expected a jax.Device, got {type(d).__name__}")
-    return devices
-
-
-def _pad_batch(objs, stacked, T0s, n_dev):
-    """Stack (when not yet stacked) and repeat pair 0 so the batch divides evenly across the
-    devices (the extra results are dropped)."""
-    extra = (-len(objs)) % n_dev
-    if stacked is None:
-        stacked = stack_objectives(objs + [objs[0]] * extra)
-    elif extra:
-        stacked = jax.tree_util.tree_map(
-            lambda x: jnp.concatenate([x, jnp.repeat(x[:1], extra, 0)], 0), stacked)
-    return stacked, np.concatenate([T0s, np.repeat(T0s[:1], extra, 0)], 0)
 
 
 # --------------------------------------------------------------------------- shell
 
 
 def register_batch(targets, sources, *, residuals=None, init=None, transform="se3",
-                   backend="builtin", max_iters=None, quality="full", devices=None):
-    """Register ``sources[i]`` onto ``targets[i]`` for every pair in one compiled, vmapped solve.
+                   backend="builtin", max_iters=None, quality="full", devices=None,
+                   search="tiled"):
+    """Register ``sources[i]`` onto ``targets[i]`` for every pair in one compiled program.
 
     Args:
         targets, sources: equal-length sequences of :class:`~splatreg.core.types.Gaussians`.
         residuals: one residual list shared by every pair (``None`` = the
-            :func:`splatreg.api.default_residuals` set, its automatic SDF width taken from the
-            batch-median target).
+            :func:`splatreg.api.default_residuals` set).
         init: ``None`` (identity), a ``(B, 4, 4)`` array of initial poses, or ``"global"``
             (:func:`splatreg.align.global_align` per pair: a Python loop over one compiled
             sweep, before the batched solve).
         transform: ``"se3"`` or ``"sim3"``.
-        backend: only ``"builtin"`` (the vmapped LM); other engines raise ``ValueError``.
+        backend: only ``"builtin"`` (the compiled LM); other engines raise ``ValueError``.
         max_iters: iteration cap (``None`` = the quality's ``max_iters``).
         quality: anything :func:`splatreg.quality.resolve_quality` accepts, resolved once for the
             largest pair.
-        devices: the ``jax.Device`` list to split the pairs across (``None`` = all local devices).
+        devices: the ``jax.Device`` list to split the pairs across (``None`` = all local
+            devices); pairs are padded with copies of pair 0 to a multiple of their number.
+        search: ``"tiled"`` (exact kd-tile nearest neighbours for plain ``ICP`` terms) or
+            ``"index"`` (the voxel-hash :class:`~splatreg.spatial_index.SpatialIndex`).
 
     Returns:
         a list of :class:`~splatreg.core.types.RegisterResult`, one per pair, ``T`` in that pair's
         caller frames; ``info`` as :func:`splatreg.register` (``timings`` holds the batch-wide
-        ``prepare_s`` / ``solve_s`` / ``register_s`` and ``batch_size``, ``n_devices``).
+        ``prepare_s`` (host) / ``solve_s`` (the compiled call, compilation included on a first
+        call) / ``register_s``, plus ``batch_size``, ``n_devices`` and ``path``: ``"traced"``
+        or ``"host-prepared"``).
 
-    Differences from looping :func:`splatreg.register`: one length ``L`` conditions every pair
-    (``register`` uses each pair's own), and ``quality`` and the default SDF width are resolved
-    once for the batch, so results agree with the loop to solver tolerance, not bit for bit.
+    Each pair is conditioned and solved as :func:`splatreg.register` does it. With
+    ``search="index"`` every pair runs ``register``'s own compiled solve (identical results when
+    the pair's buckets are the batch's); with ``"tiled"`` the correspondences are the same but
+    rows are summed in kd-tile order (and a coarse stage, for sources of 16k+ rows, samples
+    other rows), so results agree to solver tolerance. Other differences: ``quality`` is resolved
+    once for the batch, every pair is padded to the batch's largest buckets, and when the static
+    parts of the pairs' rescaled residuals differ (a length field such as
+    ``ICP.max_correspondence_distance`` divided by different ``L``) one shared ``L`` conditions
+    every pair (``info["shared_length"]``). ``info`` has no ``coarse_iters``.
 
     Raises:
         ValueError: empty or unequal-length inputs, a non-Gaussians entry, bad ``transform``,
-            ``init``, ``backend``, ``max_iters`` or ``devices``.
+            ``init``, ``backend``, ``max_iters``, ``devices`` or ``search``.
     """
-    from splatreg.api import _check_choice, _package
+    from splatreg.api import _check_choice, _package, default_residuals
 
     t0 = time.perf_counter()
     _check_choice(transform, "transform", ("se3", "sim3"))
     _check_choice(backend, "backend", ("builtin",))
+    _check_search(search)
     targets, sources = _check_pairs(targets, sources)
     devs = _resolve_devices(devices)
     q = quality if isinstance(quality, QualityConfig) else resolve_quality(
         quality, target_anchors=max(map(len, targets)), source_anchors=max(map(len, sources)))
     iters = _check_max_iters(max_iters, q.max_iters)
-    norms = _normalizers(targets, sources)
+    res_list = list(residuals) if residuals is not None else default_residuals(targets[0], q)
+    norms, shared = _normalizers(targets, sources, res_list)
     Tn0, extras = _initial_poses(init, targets, sources, norms, transform)
-    res_list = list(residuals) if residuals is not None else _default_residuals(targets, q)
-    objs, stacked = _prepare_all(res_list, targets, sources, norms, transform, q)
-    B = len(objs)
-    stacked, T0s = _pad_batch(objs, stacked, np.stack(Tn0), len(devs))
-    dtype = prepared_dtype(objs[0])
-    stacked, T0s = shard_batch((stacked, jnp.asarray(T0s, dtype)), devs)
-    jax.block_until_ready(stacked)
+    B, extra = len(targets), (-len(targets)) % len(devs)
+    tg, sg, tm, sm = _stack_pairs(targets, sources, norms, extra)
+    dtype = jnp.asarray(tg.means[:1]).dtype
+    T0s = np.stack(Tn0 + Tn0[:1] * extra).astype(dtype)
+    scaled = [tuple(cond.rescale_residual(r, n) for r in res_list) for n in norms]
+    per_pair = [with_tiled_search(r) if search == "tiled" else r for r in scaled]
+    res_dyn, res_static = _split_residuals(per_pair + per_pair[:1] * extra)
+    data = (res_dyn, _as_jax(tg), _as_jax(sg), jnp.asarray(tm), jnp.asarray(sm),
+            jnp.asarray(T0s))
     t1 = time.perf_counter()
-    out = jax.device_get(_lm_batch_jit(stacked, T0s, lm_params(dtype), max_iters=iters))
+    out, path = _solve_batch(res_static, q, transform, iters, lm_params(dtype), data,
+                             pairs_mesh(devs))
+    out = jax.device_get(out)
     t2 = time.perf_counter()
-    timings = {"prepare_s": t1 - t0, "solve_s": t2 - t1, "batch_size": B, "n_devices": len(devs)}
+    timings = {"prepare_s": t1 - t0, "solve_s": t2 - t1, "batch_size": B,
+               "n_devices": len(devs), "path": path}
+    report = Objective(plain_residuals(scaled[0]), (), None, transform)  # names / weights only
     results = []
     for i in range(B):
-        r = unstack(out, i)
-        info = lm_info(r, objs[i], quality_label=q.label, timings=dict(timings), backend="builtin")
-        res = _package(norms[i].from_normalized(np.asarray(r.T, np.float64)), info, norms[i],
-                       transform, q, extras[i])
-        results.append(res)
+        info = lm_info(unstack(out, i), report, quality_label=q.label, timings=dict(timings),
+                       backend="builtin", extra={"shared_length": shared})
+        results.append(_package(norms[i].from_normalized(np.asarray(out.T[i], np.float64)),
+                                info, norms[i], transform, q, extras[i]))
     total = time.perf_counter() - t0
-    for res in results:
-        res.info["timings"]["register_s"] = total
+    for r in results:
+        r.info["timings"]["register_s"] = total
     return results

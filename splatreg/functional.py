@@ -15,10 +15,12 @@ from splatreg.solvers.base import evaluate  # noqa: F401
 from splatreg.solvers.lm import lm_params, lm_solve  # noqa: F401
 from splatreg.solvers.backends import whitened_residuals  # noqa: F401
 from splatreg.spatial_index import knn_query, nearest  # noqa: F401
-from splatreg.batch import lm_solve_batch, stack_objectives  # noqa: F401
-from splatreg.batch import lm_solve_batch as register_batch  # noqa: F401  (pure batched solve)
+from splatreg.batch import lm_solve_batch, pairs_mesh, stack_objectives  # noqa: F401
+from splatreg.batch import register_batch_fn as register_batch  # noqa: F401  (pure batched solve)
 from splatreg.diffreg import register_fn as register  # noqa: F401  (implicit-gradient solve)
 from splatreg.pose_graph import edge_jacobians, edge_residuals, solve_pose_graph  # noqa: F401
+from splatreg.residuals.image_ops import dssim_map, fit_exposure, gaussian_blur  # noqa: F401
+from splatreg.cameras import source_cameras  # noqa: F401
 from splatreg.geometry.fpfh import fpfh_features, pair_features, spfh_histograms  # noqa: F401
 from splatreg.ransac import (  # noqa: F401  (correspondences + vmapped hypothesis scoring)
     distinct_best, edge_consistent, match_features, ransac_hypotheses, score_hypotheses,

@@ -9,7 +9,7 @@ import splatreg
 from splatreg import synthetic as syn
 from splatreg.api import Tracker, merge, register, track
 from splatreg.core.types import Gaussians
-from splatreg.residuals import ICP, SDF, Prior
+from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior
 
 from conftest import BUNNY, require_data
 
@@ -83,6 +83,34 @@ def test_large_offsets_and_units():
     p = np.asarray(move(t64(source)).means)
     dev = np.abs(p @ (np.asarray(res.T) - T_big)[:3, :3].T + (np.asarray(res.T) - T_big)[:3, 3])
     assert e["rot_deg"] < 1.0 and dev.max() < 0.005 * 1000 * _diag(target), (e, dev.max())
+
+
+def test_fixed_robust_scale_is_in_world_units():
+    # the same problem in metres and in millimetres, with the fixed kernel scale scaled along:
+    # the shell's power-of-two normalisation must rescale the kernel, so the poses agree
+    target, source, T_gt = syn.make_pair("asymmetric", 2000, rotation_deg=5.0, outliers=0.2,
+                                         noise=0.002, seed=14)
+    S = np.diag([1000.0, 1000.0, 1000.0, 1.0])
+    s = 0.01 * _diag(target)
+    a = register(target, source, residuals=[ICP(robust=Huber(s))])
+    b = register(splatreg.apply_transform(target, S), splatreg.apply_transform(source, S),
+                 residuals=[ICP(robust=Huber(1000.0 * s))])
+    e = syn.pose_error(np.asarray(a.T), np.linalg.inv(S) @ np.asarray(b.T) @ S)
+    assert e["rot_deg"] < 1e-3 and e["trans"] < 1e-5 * _diag(target), e
+    _check(a, T_gt, target)  # the kernel acts: 20 % outliers pull plain ICP ~5 deg off
+
+
+def test_rescaled_residuals_carry_robust_scales_into_the_normalised_frame():
+    from splatreg import _conditioning as cond
+
+    norm = cond.Normalizer(np.zeros(3), np.zeros(3), 4.0)
+    assert cond.rescale_residual(ICP(robust=Cauchy(2.0)), norm).robust.scale == 0.5
+    assert cond.rescale_residual(ICP(robust=("huber", 2.0)), norm).robust.scale == 0.5
+    sdf = cond.rescale_residual(SDF(sigma=2.0, robust=Huber(1.0)), norm)
+    assert (sdf.sigma, sdf.robust.scale) == (0.5, 0.25)
+    assert cond.rescale_residual(ICP(robust="huber"), norm).robust == "huber"  # adaptive
+    prior = cond.rescale_residual(Prior(robust=Huber(3.0)), norm)  # dimensionless rows
+    assert prior.robust.scale == 3.0
 
 
 def test_explicit_residuals_and_init_matrix():
@@ -208,7 +236,19 @@ def test_merge_registers_fuses_and_dedupes():
         merge([target, source], ref=5)
 
 
-def test_tracker_warm_starts_and_resets():
+def test_tracker_warm_starts_and_resets(monkeypatch):
+    from splatreg.residuals import icp as icp_mod
+
+    calls = {"index": 0, "normals": 0}
+
+    def counting(name, fn):
+        def wrapped(*a, **kw):
+            calls[name] += 1
+            return fn(*a, **kw)
+        return wrapped
+
+    monkeypatch.setattr(icp_mod, "build_index", counting("index", icp_mod.build_index))
+    monkeypatch.setattr(icp_mod, "anchor_normals", counting("normals", icp_mod.anchor_normals))
     target = syn.asymmetric_object(N, seed=12)
     tr = Tracker(target, [ICP(point_to_plane=True)], max_iters=20)
     assert tr.pose is None
@@ -219,8 +259,16 @@ def test_tracker_warm_starts_and_resets():
         step[:3, 3] = [0.01, 0.0, 0.0]
         T = step @ T
         src = syn.transform_gaussians(syn.asymmetric_object(N, seed=20 + k), np.linalg.inv(T))
+        prev = tr.pose
         res = tr.track(src)
         assert syn.pose_error(np.asarray(res.T), T)["rot_deg"] < 0.5
+    # the target's index and normals were built on the first frame only, and reusing them
+    # changes nothing: the last frame equals a fresh register from the same start
+    assert calls == {"index": 1, "normals": 1}, calls
+    assert tr.target_cache.hits >= 4  # index + normals on frames 2 and 3 (and the point checks)
+    fresh = register(target, src, residuals=[ICP(point_to_plane=True)], init=prev, max_iters=20)
+    assert calls == {"index": 2, "normals": 2}
+    np.testing.assert_allclose(np.asarray(res.T), np.asarray(fresh.T), atol=1e-6)
     np.testing.assert_allclose(tr.pose, res.T)
     tr.reset()
     assert tr.pose is None

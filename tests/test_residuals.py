@@ -70,6 +70,7 @@ def _corr(n=100, seed=0):
     (ICP(point_to_plane=True), "se3"),
     (SDF(), "sim3"),
     pytest.param(SDF(trunc_sigmas=3.0), "se3", marks=pytest.mark.slow),
+    (SDF(trunc_sigmas=3.0, knn=16, neighbours="graph"), "se3"),
 ])
 def test_builtin_jacobians_match_finite_differences(pair, res, transform):
     target, source = pair
@@ -195,6 +196,44 @@ def test_sdf_is_signed_distance_near_the_surface():
     assert abs(float(jnp.median(inn)) + h) < 0.4 * h
 
 
+def test_sdf_graph_neighbours_match_the_exact_top_k_on_the_surface():
+    # on the surface a query's k nearest anchors are (nearly) its nearest anchor's k-NN list:
+    # the graph field agrees with the exact index field there, and is still a signed distance
+    shape = synthetic.get_shape("asymmetric")
+    surf = synthetic.sample_surface(shape, 3000, seed=0)
+    target = synthetic.splat_from_surface(surf, seed=0, dtype=np.float64)
+    probe = synthetic.sample_surface(shape, 200, seed=5)
+    exact = SDF(trunc_sigmas=3.0, knn=16)
+    graph = SDF(trunc_sigmas=3.0, knn=16, neighbours="graph")
+    on = probe.points + 1e-4 * probe.normals
+    a, b = exact.residual(jnp.eye(4), target, on), graph.residual(jnp.eye(4), target, on)
+    sigma = float(exact.prepare(target, on, quality=Q, transform="se3").sigma)
+    assert float(jnp.median(jnp.abs(a - b))) < 0.02 * sigma  # rim anchors differ (~0.6 %)
+    h = 0.01
+    out = graph.residual(jnp.eye(4), target, probe.points + h * probe.normals)
+    assert abs(float(jnp.median(out)) - h) < 0.4 * h
+
+
+def test_prepared_target_work_is_shared_between_terms(pair):
+    from splatreg.residuals.base import TargetCache, target_cache_scope
+    from splatreg.solvers import prepare_objective
+
+    target, source = pair
+    res = [ICP(point_to_plane=True), SDF(trunc_sigmas=3.0, neighbours="graph")]
+    obj, _ = prepare_objective(res, target, source)
+    assert obj.states[0].index is obj.states[1].index  # one index, built once
+    assert obj.states[0].source_points is obj.states[1].source_points
+    cache = TargetCache()
+    with target_cache_scope(cache):
+        again, _ = prepare_objective(res, target, source)
+        kept, hits = len(cache), cache.hits
+        third, _ = prepare_objective(res, target, source)
+    assert kept >= 3 and len(cache) == kept and cache.hits >= hits + kept  # nothing rebuilt
+    assert third.states[1].graph is again.states[1].graph
+    np.testing.assert_array_equal(np.asarray(obj.states[0].target_normals),
+                                  np.asarray(third.states[0].target_normals))
+
+
 def test_prior_value_is_the_scaled_tangent():
     T0 = lie.se3_exp(jnp.asarray([0.3, -0.2, 0.1, 0.4, -0.5, 0.6]))
     sig = np.array([0.5, 1.0, 2.0, 0.1, 0.2, 0.3, 0.05])
@@ -245,6 +284,8 @@ def test_robust_kernels_values_and_resolution():
     (lambda: SDF(sigma=0.0), "SDF.sigma"),
     (lambda: SDF(sigma="big"), "SDF.sigma"),
     (lambda: SDF(trunc_sigmas=-2), "trunc_sigmas"),
+    (lambda: SDF(trunc_sigmas=3.0, neighbours="kd"), "SDF.neighbours"),
+    (lambda: SDF(neighbours="graph"), "trunc_sigmas"),
     (lambda: Prior(sigmas=0.0), "sigmas"),
     (lambda: Prior(sigmas=[1.0, 2.0]), "sigmas"),
     (lambda: Prior(T0=np.eye(3)), "T0"),

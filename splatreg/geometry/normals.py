@@ -55,13 +55,40 @@ def pca_normals(points, neighbour_idx):
     Returns:
       ``(M, 3)`` unit eigenvectors of the smallest eigenvalue of each neighbourhood's covariance,
       in ``points``' dtype, with arbitrary sign.
+
+    The 3x3 eigenproblem is solved in closed form (:func:`_smallest_eigvec`: the trigonometric
+    eigenvalue formula, then the null vector of ``C - lambda_min I`` as the longest cross
+    product of its rows), several times faster than a batched ``eigh`` on CPU.
     """
     nb = points[neighbour_idx]
     x = nb - jnp.mean(nb, axis=1, keepdims=True)
     cov = jnp.einsum("mki,mkj->mij", x, x, precision=jax.lax.Precision.HIGHEST) / nb.shape[1]
-    _, vecs = jnp.linalg.eigh(cov)
-    n = vecs[:, :, 0]
-    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+    return _smallest_eigvec(cov)
+
+
+def _smallest_eigvec(C):
+    """Unit eigenvector of the smallest eigenvalue of symmetric PSD ``(M, 3, 3)`` matrices.
+
+    ``lambda_min = q + 2 p cos(phi + 2 pi / 3)`` (``q = tr C / 3``, ``p^2 = |C - q I|^2 / 6``,
+    ``cos 3 phi = det((C - q I) / p) / 2``), then the cross product of two rows of
+    ``C - lambda_min I`` with the largest norm (exact when the smallest eigenvalue is simple; an
+    arbitrary vector of the eigenspace otherwise). An isotropic ``C`` gives ``+z``.
+    """
+    eye = jnp.eye(3, dtype=C.dtype)
+    q = jnp.trace(C, axis1=1, axis2=2) / 3
+    B = C - q[:, None, None] * eye
+    p = jnp.sqrt(jnp.sum(B * B, (1, 2)) / 6)
+    r = jnp.clip(jnp.linalg.det(B / jnp.where(p > 0, p, 1)[:, None, None]) / 2, -1, 1)
+    lam = q + 2 * p * jnp.cos(jnp.arccos(r) / 3 + 2 * jnp.pi / 3)
+    M = C - lam[:, None, None] * eye
+    c = jnp.stack([jnp.cross(M[:, 0], M[:, 1]), jnp.cross(M[:, 0], M[:, 2]),
+                   jnp.cross(M[:, 1], M[:, 2])], 1)
+    norms = jnp.linalg.norm(c, axis=-1)
+    best = jnp.argmax(norms, 1)
+    v = jnp.take_along_axis(c, best[:, None, None], 1)[:, 0]
+    vn = jnp.take_along_axis(norms, best[:, None], 1)
+    ok = vn > 0
+    return jnp.where(ok, v / jnp.where(ok, vn, 1), eye[2])
 
 
 @jax.jit
@@ -71,7 +98,8 @@ def orient_away_from(points, normals, center):
     return jnp.where((s < 0)[:, None], -normals, normals)
 
 
-def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = "propagate"):
+def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = "propagate",
+                            return_neighbours: bool = False):
     """Outward unit normals for a set of anchors by k-NN PCA (see the module docstring).
 
     Args:
@@ -83,8 +111,12 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
       orient: ``"propagate"`` (default, consistent over each connected k-NN component, outward on
         closed shapes) or ``"centroid"`` (each normal away from the centroid).
 
+      return_neighbours: also return the neighbour lists the PCA used.
+
     Returns:
-      ``(M, 3)`` unit normals (a JAX array) in ``points``' floating dtype.
+      ``(M, 3)`` unit normals (a JAX array) in ``points``' floating dtype; with
+      ``return_neighbours``, ``(normals, idx)`` with ``idx`` the ``(M, min(knn, M))`` int64 numpy
+      k-NN lists (nearest first).
 
     Raises:
       ValueError: malformed or empty ``points``, ``knn < 3``, or an unknown ``orient``.
@@ -102,9 +134,12 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
     idx = _neighbours(pts_j, k, index)
     normals = pca_normals(pts_j, jnp.asarray(idx))
     if orient == "centroid":
-        return orient_away_from(pts_j, normals, jnp.mean(pts_j, axis=0))
-    signs = _propagated_signs(np.asarray(pts_j, np.float64), np.asarray(normals, np.float64), idx)
-    return normals * jnp.asarray(signs, normals.dtype)[:, None]
+        normals = orient_away_from(pts_j, normals, jnp.mean(pts_j, axis=0))
+    else:
+        signs = _propagated_signs(np.asarray(pts_j, np.float64), np.asarray(normals, np.float64),
+                                  idx)
+        normals = normals * jnp.asarray(signs, normals.dtype)[:, None]
+    return (normals, idx) if return_neighbours else normals
 
 
 def _neighbours(pts, k: int, index) -> np.ndarray:

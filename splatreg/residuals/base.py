@@ -25,6 +25,8 @@ exactly once.
 from __future__ import annotations
 
 import abc
+import contextlib
+import contextvars
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -38,7 +40,8 @@ from splatreg.core.types import Frame, Gaussians, validate_points
 __all__ = [
     "Residual", "RobustKernel", "Huber", "Cauchy", "resolve_robust", "Rows", "Inputs",
     "dof_of", "points_of", "mask_of", "sample_rows", "point_jacobian", "plane_jacobian", "map_rows",
-    "anchor_normals", "PreparedResidual", "opt_int", "opt_float",
+    "anchor_normals", "PreparedResidual", "opt_int", "opt_float", "TargetCache",
+    "target_cache_scope", "target_work", "source_work",
 ]
 
 _TRANSFORMS = {"se3": 6, "sim3": 7}
@@ -298,7 +301,9 @@ def points_of(x, name: str):
         pts = x.point_cloud
     else:
         pts = x if hasattr(x, "shape") else np.asarray(x)
-    return jnp.asarray(validate_points(pts, f"{name} points", allow_empty=False))
+    # validated once per solve (the residuals of one solve ask for the same clouds)
+    return source_work(pts, None, ("points",), lambda: jnp.asarray(
+        validate_points(pts, f"{name} points", allow_empty=False)))
 
 
 def mask_of(mask, n: int, name: str):
@@ -369,14 +374,21 @@ def map_rows(fn, arrays, chunk: int):
     return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:n], out)
 
 
-def anchor_normals(points, mask, knn: int, orient: str = "propagate"):
+def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
+                   return_neighbours: bool = False):
     """Unit normals of the valid rows of ``points`` (k-NN PCA over valid rows only, so padding
-    never enters a neighbourhood); padded rows get ``+z``. Shell-level (runs once per solve)."""
+    never enters a neighbourhood); padded rows get ``+z``. Shell-level (runs once per solve).
+
+    With ``return_neighbours`` also returns the ``(M, min(knn, M))`` int32 k-NN lists the PCA
+    used (each valid row's nearest valid rows, itself first; padded rows list padded rows).
+    """
     from splatreg.geometry.normals import estimate_anchor_normals
 
     m = np.asarray(mask, bool)
     if m.all():
-        return estimate_anchor_normals(points, knn=knn, orient=orient)
+        out = estimate_anchor_normals(points, knn=knn, orient=orient,
+                                      return_neighbours=return_neighbours)
+        return (out[0], jnp.asarray(out[1], jnp.int32)) if return_neighbours else out
     valid = np.flatnonzero(m)
     if valid.size == 0:
         raise ValueError("target_mask: no valid target points")
@@ -389,8 +401,93 @@ def anchor_normals(points, mask, knn: int, orient: str = "propagate"):
     parked = pts.copy()
     parked[pad] = hi + 10.0 * ext
     parked[pad, 0] += ext * np.arange(1, pad.size + 1)
-    normals = estimate_anchor_normals(jnp.asarray(parked), knn=knn, orient=orient)
-    return jnp.where(jnp.asarray(m)[:, None], normals, jnp.zeros_like(normals).at[:, 2].set(1))
+    normals, nb = estimate_anchor_normals(jnp.asarray(parked), knn=knn, orient=orient,
+                                          return_neighbours=True)
+    normals = _plus_z_where_padded(normals, jnp.asarray(m))
+    return (normals, jnp.asarray(nb, jnp.int32)) if return_neighbours else normals
+
+
+@jax.jit
+def _plus_z_where_padded(normals, mask):
+    return jnp.where(mask[:, None], normals, jnp.zeros_like(normals).at[:, 2].set(1))
+
+
+# --------------------------------------------------------------------------- target-side cache
+
+
+class TargetCache:
+    """Target-side prepared work (spatial index, normals, neighbour lists), keyed by the target.
+
+    Entries are keyed by the identity of the ``target`` / ``target_mask`` objects a residual's
+    ``prepare`` receives plus a description of the work (e.g. ``("normals", 30, "centroid")``),
+    and hold references to those objects, so an entry can never be served for another target.
+    :func:`splatreg.solvers.base.prepare_objective` installs a fresh cache for each solve (the
+    ICP and SDF terms then share one index); :class:`splatreg.Tracker` keeps one across frames
+    (its target never changes). ``hits`` / ``misses`` count lookups.
+    """
+
+    def __init__(self):
+        self._store = {}
+        self._transient = {}
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, target, mask, key, fn, *, transient: bool = False):
+        """``fn()`` computed once per ``(target, mask, key)``; ``transient`` entries (source-side
+        work) live only until :meth:`clear_transient` (the end of the solve)."""
+        store = self._transient if transient else self._store
+        k = (id(target), id(mask), key)
+        hit = store.get(k)
+        if hit is not None and hit[0] is target and hit[1] is mask:
+            self.hits += 1
+            return hit[2]
+        self.misses += 1
+        value = fn()
+        store[k] = (target, mask, value)
+        return value
+
+    def __len__(self) -> int:
+        """Number of kept (target-side) entries."""
+        return len(self._store)
+
+    def clear_transient(self):
+        """Drop the per-solve (source-side) entries."""
+        self._transient.clear()
+
+
+_ACTIVE_CACHE: contextvars.ContextVar = contextvars.ContextVar("splatreg_target_cache",
+                                                               default=None)
+
+
+@contextlib.contextmanager
+def target_cache_scope(cache: TargetCache | None = None):
+    """Make ``cache`` (a new one for ``None``) the active :class:`TargetCache` in this block;
+    an already active cache is kept when ``cache`` is ``None``. Yields the active cache."""
+    active = _ACTIVE_CACHE.get()
+    use = cache if cache is not None else (active if active is not None else TargetCache())
+    token = _ACTIVE_CACHE.set(use)
+    try:
+        yield use
+    finally:
+        _ACTIVE_CACHE.reset(token)
+
+
+def target_work(target, mask, key, fn):
+    """``fn()`` through the active :class:`TargetCache` (plain ``fn()`` when none is active).
+
+    For a residual's ``prepare``: ``key`` must describe everything ``fn`` depends on besides
+    ``target`` and ``mask`` (sizes, orientation mode...).
+    """
+    cache = _ACTIVE_CACHE.get()
+    return fn() if cache is None else cache.get(target, mask, key, fn)
+
+
+def source_work(source, mask, key, fn):
+    """Like :func:`target_work` for source-side work (the source sample): shared by the
+    residuals of one solve (so their correspondence searches are the same computation), never
+    kept across solves."""
+    cache = _ACTIVE_CACHE.get()
+    return fn() if cache is None else cache.get(source, mask, key, fn, transient=True)
 
 
 class PreparedResidual(Residual):

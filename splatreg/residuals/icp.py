@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from splatreg.core import lie
 from splatreg.residuals.base import (
     PreparedResidual, Rows, anchor_normals, dof_of, map_rows, mask_of, plane_jacobian,
-    opt_float, opt_int, point_jacobian, points_of, sample_rows,
+    opt_float, opt_int, point_jacobian, points_of, sample_rows, source_work, target_work,
 )
 from splatreg.spatial_index import build_index, nearest
 
@@ -97,14 +97,20 @@ class ICP(PreparedResidual):
         dof_of(transform)
         tp = points_of(target, "target")
         tmask = mask_of(target_mask, tp.shape[0], "target_mask")
-        index = build_index(tp, mask=None if target_mask is None else tmask)
+        # target-side work goes through the active TargetCache (shared with an SDF term in the
+        # same solve, and across a Tracker's frames)
+        index = target_work(target, target_mask, ("index",),
+                            lambda: build_index(tp, mask=None if target_mask is None else tmask))
         normals = None
         if self.point_to_plane:
             # the sign of a normal cancels in r^2 and J^T r: skip the orientation pass
-            normals = anchor_normals(tp, tmask, self.knn or quality.knn, orient="centroid")
+            knn = self.knn or quality.knn
+            normals = target_work(target, target_mask, ("normals", knn, "centroid"),
+                                  lambda: anchor_normals(tp, tmask, knn, orient="centroid"))
         src = points_of(source, "source")
         n = self.n_points if self.n_points is not None else quality.n_points
-        sp, sm = sample_rows(src, mask_of(source_mask, src.shape[0], "source_mask"), n)
+        sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(
+            src, mask_of(source_mask, src.shape[0], "source_mask"), n))
         dt = tp.dtype
         tau = None if self.max_correspondence_distance is None else \
             jnp.asarray(self.max_correspondence_distance, dt)
@@ -168,7 +174,11 @@ def _select(r, dist, state: ICPState) -> Rows:
 def _spacing(index, points, dtype):
     """Typical target point spacing: the index's median-spacing estimate (a bounding-box
     estimate when every point coincides)."""
-    s = jnp.asarray(getattr(index, "spacing", 0.0), dtype)
+    return _spacing_jit(jnp.asarray(getattr(index, "spacing", 0.0), dtype), points)
+
+
+@jax.jit
+def _spacing_jit(s, points):
     ext = jnp.max(points, 0) - jnp.min(points, 0)
     box = (jnp.prod(jnp.maximum(ext, 1e-12)) / points.shape[0]) ** (1 / 3)
-    return jnp.where(s > 0, s, box).astype(dtype)
+    return jnp.where(s > 0, s, box).astype(s.dtype)

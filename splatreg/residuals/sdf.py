@@ -9,7 +9,10 @@ bandwidth ``sigma``), one row per source sample. The field returns ``d`` and its
 
 (the last column only for Sim(3)). Prepared once per solve: anchor normals (k-NN PCA, outward),
 anchor weights, ``sigma`` (auto: twice the median Gaussian scale of the target), the source
-sample and, for the truncated field, a spatial index over the anchors.
+sample and, for the truncated field, a spatial index over the anchors (and, with
+``neighbours="graph"``, the anchors' k-NN lists). Target-side work goes through the active
+:class:`~splatreg.residuals.base.TargetCache`, so it is shared with an ICP term of the same solve
+and reused across a :class:`splatreg.Tracker`'s frames.
 """
 
 from __future__ import annotations
@@ -23,16 +26,18 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.core.types import Gaussians
-from splatreg.geometry.gaussian_sdf import sdf_field, sdf_field_trunc
+from splatreg.geometry.gaussian_sdf import _finalize, _trunc_block, sdf_field, sdf_field_trunc
+from splatreg.geometry.gaussian_sdf import _prepare as _sdf_inputs
 from splatreg.residuals.base import (
     PreparedResidual, Rows, anchor_normals, dof_of, map_rows, mask_of, opt_float, opt_int,
-    plane_jacobian, points_of, sample_rows,
+    plane_jacobian, points_of, sample_rows, source_work, target_work,
 )
-from splatreg.spatial_index import build_index
+from splatreg.spatial_index import build_index, nearest
 
 __all__ = ["SDF", "SDFState", "auto_sdf_sigma"]
 
 _SIGMA_MULT = 2.0
+_NEIGHBOURS = ("index", "graph")
 
 
 class SDFState(eqx.Module):
@@ -47,6 +52,7 @@ class SDFState(eqx.Module):
     index: Any
     source_points: Any
     source_mask: Any
+    graph: Any
     k: int = eqx.field(static=True)
     chunk: int = eqx.field(static=True)
     sdf_chunk: int = eqx.field(static=True)
@@ -71,7 +77,7 @@ def auto_sdf_sigma(target: Gaussians, mask=None):
 
 class SDF(PreparedResidual):
     """``SDF(sigma=None, weight=1.0, n_points=None, *, robust=None, trunc_sigmas=None,
-    use_opacity=False, knn=None)``.
+    use_opacity=False, knn=None, neighbours="index")``.
 
     Args:
         sigma: kernel bandwidth in the target's units; ``None`` (or ``"auto"``) derives it as
@@ -84,6 +90,14 @@ class SDF(PreparedResidual):
             ``trunc_sigmas * sigma`` -- the fast tracking path.
         use_opacity: weight each anchor by ``sigmoid(opacity)`` (opacities are stored logits).
         knn: normal-estimation neighbourhood and truncated top-k size; ``None`` = quality's.
+        neighbours: how the truncated field finds each query's ``k`` anchors (only with
+            ``trunc_sigmas``). ``"index"``: the exact ``k`` nearest, one k-NN search through
+            the spatial index per query. ``"graph"``: the ``k``-NN list (from the normal
+            estimation, prepared once) of the query's nearest anchor, one nearest-neighbour
+            search per query (several times cheaper). By the triangle inequality the two sets
+            agree for a query on the surface and differ only at the rim of the neighbourhood as
+            it moves off (by less than the distance to the nearest anchor); the field stays
+            the exact truncated proxy over the set used, with its exact gradient.
     """
 
     sigma: Any = eqx.field(default=None, static=True)
@@ -91,9 +105,10 @@ class SDF(PreparedResidual):
     trunc_sigmas: Any = eqx.field(default=None, static=True)
     use_opacity: bool = eqx.field(default=False, static=True)
     knn: Any = eqx.field(default=None, static=True)
+    neighbours: str = eqx.field(default="index", static=True)
 
     def __init__(self, sigma=None, weight=1.0, n_points=None, *, robust=None, trunc_sigmas=None,
-                 use_opacity=False, knn=None):
+                 use_opacity=False, knn=None, neighbours="index"):
         auto = isinstance(sigma, str) and sigma == "auto"
         self.sigma = None if auto else opt_float(sigma, "SDF", "sigma")
         self.weight = weight
@@ -102,6 +117,12 @@ class SDF(PreparedResidual):
         self.trunc_sigmas = opt_float(trunc_sigmas, "SDF", "trunc_sigmas")
         self.use_opacity = bool(use_opacity)
         self.knn = opt_int(knn, "SDF", "knn", 3)
+        if neighbours not in _NEIGHBOURS:
+            raise ValueError(f"SDF.neighbours: expected one of {_NEIGHBOURS}, got {neighbours!r}")
+        if neighbours == "graph" and self.trunc_sigmas is None:
+            raise ValueError("SDF.neighbours='graph' needs trunc_sigmas (the full field reads "
+                             "every anchor)")
+        self.neighbours = neighbours
 
     def dim(self) -> int:
         return 1
@@ -117,7 +138,11 @@ class SDF(PreparedResidual):
         anchors = points_of(target, "target")
         tmask = mask_of(target_mask, anchors.shape[0], "target_mask")
         knn = self.knn or quality.knn
-        normals = anchor_normals(anchors, tmask, knn, orient="propagate")
+        # target-side work through the active TargetCache (see residuals.base.TargetCache)
+        normals, graph = target_work(
+            target, target_mask, ("normals+neighbours", knn, "propagate"),
+            lambda: anchor_normals(anchors, tmask, knn, orient="propagate",
+                                   return_neighbours=True))
         weights = None
         if self.use_opacity:
             if not isinstance(target, Gaussians):
@@ -130,23 +155,30 @@ class SDF(PreparedResidual):
                     "SDF(sigma=None) derives sigma from the target's Gaussian scales, but the "
                     f"target is a {type(target).__name__}; pass sigma= explicitly"
                 )
-            sigma = auto_sdf_sigma(target, None if target_mask is None else tmask)
+            sigma = target_work(target, target_mask, ("sdf_sigma",), lambda: auto_sdf_sigma(
+                target, None if target_mask is None else tmask))
         else:
             sigma = self.sigma
         index, trunc = None, None
         if self.trunc_sigmas is not None:
-            index = build_index(anchors, mask=tmask)
+            index = target_work(target, target_mask, ("index",),
+                                lambda: build_index(anchors, mask=tmask))
             trunc = jnp.asarray(self.trunc_sigmas, anchors.dtype)
+        if self.neighbours != "graph":
+            graph = None
         src = points_of(source, "source")
         n = self.n_points if self.n_points is not None else quality.n_points
-        sp, sm = sample_rows(src, mask_of(source_mask, src.shape[0], "source_mask"), n)
+        sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(
+            src, mask_of(source_mask, src.shape[0], "source_mask"), n))
         return SDFState(
             anchors, normals, weights, tmask, jnp.asarray(sigma, anchors.dtype), trunc, index,
-            sp, sm, k=min(knn, int(anchors.shape[0])), chunk=quality.jac_row_chunk,
+            sp, sm, graph, k=min(knn, int(anchors.shape[0])), chunk=quality.jac_row_chunk,
             sdf_chunk=quality.sdf_chunk_size,
         )
 
     def _field(self, state: SDFState, q):
+        if state.graph is not None:
+            return _graph_field(state, q)
         if state.trunc_sigmas is None:
             return sdf_field(state.anchors, state.normals, state.weights, q, state.sigma,
                              chunk_size=state.sdf_chunk, anchor_mask=state.anchor_mask)
@@ -177,3 +209,14 @@ class SDF(PreparedResidual):
 
     def linearize(self, T, state: SDFState, transform: str):
         return self._eval(T, state, dof_of(transform))
+
+
+def _graph_field(state: SDFState, q):
+    """Truncated field over the prepared k-NN list of each query's nearest anchor."""
+    p, a, n, om, valid = _sdf_inputs(state.anchors, state.normals, state.weights, q,
+                                     state.anchor_mask)
+    i, _ = nearest(state.index, q)
+    inv_s2 = 1 / state.sigma**2
+    r2 = (state.trunc_sigmas * state.sigma) ** 2
+    d, _, grad = _finalize(*_trunc_block(p, state.graph[i], a, n, om, valid, inv_s2, r2), inv_s2)
+    return d, grad

@@ -4,7 +4,9 @@
   for one step (:class:`DenseSolver` is the default: a dense LU solve of the 6x6 / 7x7 system).
 * :func:`prepare_objective` validates the inputs, resolves the quality policy and runs every
   residual's ``prepare`` **once** (target index, normals, source sample), returning an
-  :class:`Objective` pytree.
+  :class:`Objective` pytree. Target-side work is shared between the residuals through a
+  :class:`~splatreg.residuals.base.TargetCache` (a fresh one per call unless one is active,
+  as a :class:`splatreg.Tracker`'s is).
 * :func:`evaluate` is the one assembly path for every residual term, used inside the compiled
   loops: rows and Jacobians from each residual, masked rows zeroed, the robust IRLS weight and the
   residual ``weight`` applied exactly once, ``J^T W J`` / ``J^T W r`` accumulated (``dof x dof``),
@@ -18,12 +20,13 @@ import abc
 from typing import Any, NamedTuple, Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import Frame, Gaussians
 from splatreg.quality import QualityConfig, resolve_quality
-from splatreg.residuals.base import Residual, dof_of, points_of, resolve_robust
+from splatreg.residuals.base import Residual, dof_of, points_of, resolve_robust, target_cache_scope
 
 __all__ = [
     "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation",
@@ -223,11 +226,17 @@ def _length_scale(source, target, source_mask, dtype):
         except ValueError:
             continue
         m = jnp.ones(p.shape[:1], bool) if m is None else jnp.asarray(m, bool)
-        c = jnp.sum(jnp.where(m[:, None], p, 0), 0) / jnp.maximum(jnp.sum(m), 1)
-        d2 = jnp.sum(jnp.where(m[:, None], (p - c) ** 2, 0)) / jnp.maximum(jnp.sum(m), 1)
-        L = jnp.sqrt(d2)
-        return jnp.where(L > 0, L, 1.0).astype(dtype)
+        return _rms_radius(p, m).astype(dtype)
     return jnp.ones((), dtype)
+
+
+@jax.jit
+def _rms_radius(p, m):
+    """RMS distance of the valid rows to their centroid (1 when it is 0)."""
+    c = jnp.sum(jnp.where(m[:, None], p, 0), 0) / jnp.maximum(jnp.sum(m), 1)
+    d2 = jnp.sum(jnp.where(m[:, None], (p - c) ** 2, 0)) / jnp.maximum(jnp.sum(m), 1)
+    L = jnp.sqrt(d2)
+    return jnp.where(L > 0, L, 1.0)
 
 
 def prepare_objective(residuals, target, source, *, transform: str = "se3", quality="full",
@@ -251,6 +260,15 @@ def prepare_objective(residuals, target, source, *, transform: str = "se3", qual
     """
     residuals = _as_residual_tuple(residuals)
     dof_of(transform)
+    with target_cache_scope() as cache:  # the active cache (a Tracker's), else a fresh one
+        try:
+            return _prepare(residuals, target, source, transform, quality, target_mask,
+                            source_mask)
+        finally:
+            cache.clear_transient()
+
+
+def _prepare(residuals, target, source, transform, quality, target_mask, source_mask):
     for i, r in enumerate(residuals):
         _check_requires(r, i, target, source)
     if isinstance(quality, QualityConfig):

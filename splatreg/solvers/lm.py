@@ -24,7 +24,14 @@ Each iteration (the four visible steps of ICP, inside the loop):
    lower (then ``lambda /= factor``), else keep ``T`` and ``lambda *= factor``; test convergence.
 
 The trial pose's linearisation is reused as the next iterate's when accepted, so one iteration
-costs one correspondence search and one assembly.
+costs one correspondence search and one assembly. Residual states that share an array (the ICP
+and SDF terms of one solve share the target's spatial index and the source sample) pass it to
+the compiled program once, so their identical nearest-neighbour searches are one computation.
+
+Coarse to fine (``run_lm(coarse=...)``, what ``register`` uses from a cold start):
+:func:`lm_solve_coarse_to_fine` first solves on every ``stride``-th source row with loose
+tolerances, then on all rows from that pose, in one compiled program. Far from the optimum the
+correspondence searches are slowest (queries off the surface); the sample takes those iterations.
 
 Stopping (``info["stop_reason"]``): ``"converged_step"`` (an accepted step with scaled norm
 ``<= xtol``, or a rejected one ``<= 100 xtol``: the damped Gauss-Newton direction cannot lower
@@ -55,7 +62,8 @@ from splatreg.solvers.base import (
 
 __all__ = [
     "LMParams", "LMResult", "lm_params", "lm_solve", "run_lm", "STOP_REASONS", "CONVERGED_REASONS",
-    "lm_info", "initial_pose",
+    "lm_info", "initial_pose", "lm_solve_coarse_to_fine", "coarsen_objective",
+    "auto_coarse_stride",
 ]
 
 (RUNNING, CONVERGED_STEP, CONVERGED_COST, CONVERGED_GRADIENT, MAX_ITERS, NONFINITE,
@@ -216,6 +224,93 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
 
 _lm_jit = eqx.filter_jit(lm_solve)
 
+_COARSE_XTOL = 1e-4  # a coarse stage stops at this scaled step (its optimum is a sample's)
+_COARSE_FTOL = 1e-6
+
+
+def coarsen_objective(objective: Objective, stride: int) -> Objective:
+    """Every ``stride``-th source row of each builtin residual state (those with
+    ``source_points`` / ``source_mask``), its weight multiplied by (valid rows before) / (valid
+    rows after), so each term keeps its share of the cost; other states are unchanged (pure)."""
+    residuals, states = [], []
+    for r, st in zip(objective.residuals, objective.states):
+        rows = getattr(st, "source_points", None)
+        if stride > 1 and hasattr(st, "source_mask") and rows is not None \
+                and rows.shape[0] >= 2 * stride:
+            full = jnp.sum(st.source_mask)
+            st = eqx.tree_at(lambda s: (s.source_points, s.source_mask), st,
+                             (st.source_points[::stride], st.source_mask[::stride]))
+            ratio = full / jnp.maximum(jnp.sum(st.source_mask), 1)
+            r = eqx.tree_at(lambda x: x.weight, r, r.weight * ratio.astype(r.weight.dtype))
+        residuals.append(r)
+        states.append(st)
+    return Objective(tuple(residuals), tuple(states), objective.length_scale, objective.transform)
+
+
+def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = None, *,
+                            max_iters: int = 50, solver: Solver | None = None,
+                            stride: int = 8):
+    """Two LM stages in one program: every ``stride``-th source row first (loose tolerances:
+    scaled step ``1e-4``, relative decrease ``1e-6``), then all rows from that pose with
+    ``params``.
+
+    Far from the optimum most of the iterations happen on the cheap sample, and the full-size
+    correspondence searches start near the surface, where they are fastest. Each stage has
+    ``max_iters``. Returns ``(fine LMResult, coarse LMResult)``; the fine one is the solution
+    (its cost, history, covariance are the full problem's).
+    """
+    dtype = prepared_dtype(objective)
+    params = lm_params(dtype) if params is None else params
+    loose = params._replace(xtol=jnp.maximum(params.xtol, _COARSE_XTOL).astype(dtype),
+                            ftol=jnp.maximum(params.ftol, _COARSE_FTOL).astype(dtype))
+    coarse = lm_solve(coarsen_objective(objective, stride), T0, loose, max_iters=max_iters,
+                      solver=solver)
+    T1 = jnp.where(jnp.all(jnp.isfinite(coarse.T)), coarse.T, jnp.asarray(T0, dtype))
+    return lm_solve(objective, T1, params, max_iters=max_iters, solver=solver), coarse
+
+
+class _Skeleton(NamedTuple):
+    """Static part of an objective whose array leaves were de-duplicated by identity."""
+
+    treedef: Any
+    where: tuple  # per leaf: index into the unique arrays (>= 0) or -1 - index into statics
+    statics: tuple
+
+
+def _dedupe(objective: Objective):
+    """``(unique array leaves, skeleton)``: an array shared by several residual states (one
+    spatial index, one source sample) becomes ONE argument of the compiled solve, so the
+    identical correspondence searches those residuals run are one computation for XLA's
+    common-subexpression elimination."""
+    leaves, treedef = jax.tree_util.tree_flatten(objective)
+    uniq, pos, where, statics = [], {}, [], []
+    for x in leaves:
+        if eqx.is_array(x):
+            if id(x) not in pos:
+                pos[id(x)] = len(uniq)
+                uniq.append(x)
+            where.append(pos[id(x)])
+        else:
+            where.append(-1 - len(statics))
+            statics.append(x)
+    return uniq, _Skeleton(treedef, tuple(where), tuple(statics))
+
+
+def _rebuild(uniq, sk: _Skeleton) -> Objective:
+    leaves = [uniq[w] if w >= 0 else sk.statics[-1 - w] for w in sk.where]
+    return jax.tree_util.tree_unflatten(sk.treedef, leaves)
+
+
+@eqx.filter_jit
+def _run_compiled(uniq, skeleton, T0, params, max_iters, solver, stride):
+    objective = _rebuild(uniq, skeleton)
+    if stride > 1:
+        res, coarse = lm_solve_coarse_to_fine(objective, T0, params, max_iters=max_iters,
+                                              solver=solver, stride=stride)
+        return res, coarse.n_iters
+    return lm_solve(objective, T0, params, max_iters=max_iters, solver=solver), jnp.zeros(
+        (), jnp.int32)
+
 
 # --------------------------------------------------------------------------- shell
 
@@ -240,7 +335,7 @@ def _check_max_iters(max_iters, default: int) -> int:
 
 def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,
            quality="full", solver: Solver | None = None, target_mask=None, source_mask=None,
-           xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4):
+           xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None):
     """Register ``source`` onto ``target`` with the builtin LM; returns ``(T, info)``.
 
     Args:
@@ -253,6 +348,9 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         solver: step solver (default :class:`~splatreg.solvers.base.DenseSolver`).
         target_mask, source_mask: optional ``(N,)`` bool validity masks (padding False).
         xtol, ftol, gtol, lambda_init: convergence tolerances and initial damping (traced).
+        coarse: ``None`` / ``1`` (one stage), a stride ``>= 2`` (first solve on every
+            ``coarse``-th source row, :func:`lm_solve_coarse_to_fine`, then on all of them) or
+            ``"auto"`` (:func:`auto_coarse_stride`; what ``register`` uses from a cold start).
 
     Returns:
         ``(T, info)``: ``T`` the ``(4, 4)`` pose (input dtype); ``info`` a dict with ``cost``,
@@ -262,7 +360,8 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         ``covariance`` (its inverse, ``None`` when singular), ``residuals`` (per-term breakdown:
         ``type``, ``weight``, ``cost``, ``n_valid`` and the term's diagnostics), ``timings``
         (``prepare_s``, ``solve_s`` incl. any compilation, ``total_s``), ``quality`` (label),
-        ``transform``, ``backend`` (``"builtin"``), ``damping``.
+        ``transform``, ``backend`` (``"builtin"``), ``damping``; with ``coarse``, also
+        ``coarse_iters`` and ``coarse_stride`` (``n_iters`` counts the full-size stage).
 
     Raises:
         ValueError: bad residuals, inputs, transform, quality, ``T0`` or ``max_iters``.
@@ -275,14 +374,42 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
     T0 = initial_pose(T0, dtype)
     iters = _check_max_iters(max_iters, q.max_iters)
     params = lm_params(dtype, xtol=xtol, ftol=ftol, gtol=gtol, lambda_init=lambda_init)
+    stride = _check_coarse(coarse, objective)
     jax.block_until_ready(objective)
     t1 = time.perf_counter()
-    res = _lm_jit(objective, T0, params, max_iters=iters, solver=solver)
-    res = jax.device_get(res)
+    uniq, skeleton = _dedupe(objective)
+    res, n_c = jax.device_get(_run_compiled(uniq, skeleton, T0, params, iters, solver, stride))
+    extra = {"coarse_iters": int(n_c), "coarse_stride": stride} if stride > 1 else None
     t2 = time.perf_counter()
     timings = {"prepare_s": t1 - t0, "solve_s": t2 - t1, "total_s": t2 - t0}
-    info = lm_info(res, objective, quality_label=q.label, timings=timings, backend="builtin")
+    info = lm_info(res, objective, quality_label=q.label, timings=timings, backend="builtin",
+                   extra=extra)
     return jnp.asarray(res.T, dtype), info
+
+
+_COARSE_MIN_ROWS = 2048  # rows the coarse stage keeps at least
+_COARSE_FROM_ROWS = 16384  # "auto" coarsens from this many source rows
+
+
+def auto_coarse_stride(objective: Objective) -> int:
+    """``coarse="auto"``: the power-of-two stride leaving >= 2048 rows of the largest builtin
+    source sample, when it has >= 16384 rows; else 1 (one stage)."""
+    rows = max([int(st.source_points.shape[0]) for st in objective.states
+                if getattr(st, "source_points", None) is not None
+                and hasattr(st, "source_mask")] or [0])
+    if rows < _COARSE_FROM_ROWS:
+        return 1
+    return 1 << int(np.floor(np.log2(rows / _COARSE_MIN_ROWS)))
+
+
+def _check_coarse(coarse, objective: Objective) -> int:
+    if coarse is None:
+        return 1
+    if isinstance(coarse, str) and coarse == "auto":
+        return auto_coarse_stride(objective)
+    if isinstance(coarse, bool) or not hasattr(coarse, "__index__") or coarse < 1:
+        raise ValueError(f"coarse: expected None, 'auto' or an int stride >= 1, got {coarse!r}")
+    return int(coarse)
 
 
 def _term_records(objective: Objective, terms, n_valid, stats) -> list[dict]:

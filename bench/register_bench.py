@@ -1,0 +1,284 @@
+"""Registration benchmark: ``splatreg.register`` next to Open3D ICP and small_gicp GICP.
+
+Three parts, every peer in the same run, from the same starts:
+
+1. **Speed targets** (``--n`` Gaussians, 20k; ``--quick`` 5k): the asymmetric object pair of
+   ``bench/solve_bench.py`` (independent surface samplings, 0.1 % noise, 10 deg about a random
+   axis plus ~2 % of the diagonal of translation), SE(3). ``register`` with
+   ``[ICP(point_to_plane=True)]`` and with the default residuals (ICP + SDF); Open3D
+   point-to-plane ICP with its normal estimation (k = 30) inside the timing and, separately,
+   with the normals precomputed; Open3D point-to-point ICP; small_gicp GICP. ``register``
+   reports its first call in the process (compile + run) and the median of ``--repeats`` warm
+   calls, split into ``prepare_s`` (index, normals, sampling: paid on every call) and
+   ``solve_s`` (the compiled loop); peers the median of ``--repeats`` calls.
+2. **Known-transform grid** at each size of ``--sizes`` (5k, 20k, 50k; ``--quick`` 5k):
+   rotations 5 / 30 / 90 / 120 deg about a seeded random axis, SE(3) cells (scale 1) and Sim(3)
+   cells (scales 0.8 / 1.0 / 1.3), 0.2 % noise, independent resampling, ``--seeds`` seeds.
+   Methods: ``register(init="global")`` and ``register(init=None)`` (the cell's transform, the
+   default residuals; ``init=None`` re-centres both clouds, i.e. starts where the peers do),
+   Open3D point-to-point / point-to-plane ICP and small_gicp GICP from the centroid-aligned
+   identity (no correspondence-distance cap, 100 iterations). Success: rotation < 1 deg,
+   translation < 0.5 % of the bbox diagonal, scale < 1 % (the issue's accuracy gate). Per
+   (size, transform, method): the first call (``first_s``, compile included for ``register``)
+   and the median warm time over the cells.
+3. **Stanford bunny scans** (``bun000/bun045``, ``bun000/bun315``, ``bun045/bun090``; every 4th
+   vertex), ground truth from ``bun.conf``, started 15 deg and 1 cm off the truth: ``register``
+   with point-to-plane and point-to-point ICP (max correspondence distance 1 cm, the partial-
+   overlap setting), the peers with the same cap. Success: < 1 deg and < 2 mm.
+
+Peers use every core (Open3D's OpenMP default, small_gicp ``num_threads = cpu_count``); splatreg
+runs on XLA's CPU thread pool. The machine's load is printed: on a shared machine compare
+methods within one run, not across runs.
+
+Run: ``python bench/register_bench.py`` (or ``--quick``). Writes
+``bench/results/register_bench.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+ROTATIONS = (5.0, 30.0, 90.0, 120.0)
+SIM3_SCALES = (0.8, 1.0, 1.3)
+SPEED_TRANSLATION = (0.03, -0.02, 0.015)  # as bench/solve_bench.py
+BUNNY_PAIRS = (("bun000.ply", "bun045.ply"), ("bun000.ply", "bun315.ply"),
+               ("bun045.ply", "bun090.ply"))
+PEERS = ("open3d ICP p2p", "open3d ICP p2plane", "small_gicp GICP")
+
+
+# --------------------------------------------------------------------------- runners
+
+
+def _register(target, source, **kw):
+    from splatreg import register
+
+    t0 = time.perf_counter()
+    res = register(target, source, **kw)
+    return res, time.perf_counter() - t0
+
+
+def _peer(name, tgt, src, T0, max_dist):
+    if name == "open3d ICP p2p":
+        return C.o3d_icp(tgt, src, T0, plane=False, max_dist=max_dist)
+    if name == "open3d ICP p2plane":
+        return C.o3d_icp(tgt, src, T0, plane=True, max_dist=max_dist)
+    return C.small_gicp_align(tgt, src, T0, kind="GICP", max_dist=max_dist)
+
+
+# --------------------------------------------------------------------------- 1. speed
+
+
+def speed(n: int, repeats: int) -> list[dict]:
+    from splatreg.residuals import ICP
+    from splatreg.synthetic import make_pair
+
+    target, source, T_gt = make_pair("asymmetric", n, rotation_deg=10.0,
+                                     translation=SPEED_TRANSLATION, noise=0.001, seed=0)
+    tgt, src = np.asarray(target.means), np.asarray(source.means)
+    rows = []
+    for name, kw in (("splatreg register ICP p2plane", dict(residuals=[ICP(point_to_plane=True)])),
+                     ("splatreg register default (ICP + SDF)", {})):
+        _, first = _register(target, source, **kw)
+        runs = [_register(target, source, **kw) for _ in range(repeats)]
+        res = runs[-1][0]
+        tm = lambda k: statistics.median(r.info["timings"][k] for r, _ in runs)  # noqa: E731
+        warm = statistics.median(t for _, t in runs)
+        rows.append({"method": name, "first_s": first, "compile_s": first - warm, "time_s": warm,
+                     "prepare_s": tm("prepare_s"), "solve_s": tm("solve_s"),
+                     "iters": f"{res.info.get('coarse_iters', 0)}+{res.info['n_iters']}",
+                     **C.errors(res.T, T_gt)})
+    T0 = C.centroid_start(tgt, src)
+    big = 1e3 * C.bbox_diag(tgt)
+    prepared = C.o3d_cloud(tgt, normals=True)
+    cases = [("open3d ICP p2plane (normals inside)", lambda: C.o3d_icp(
+                 tgt, src, T0, plane=True, max_dist=big)),
+             ("open3d ICP p2plane (normals precomputed)", lambda: C.o3d_icp(
+                 tgt, src, T0, plane=True, max_dist=big, target_cloud=prepared)),
+             ("open3d ICP p2p", lambda: C.o3d_icp(tgt, src, T0, plane=False, max_dist=big)),
+             ("small_gicp GICP", lambda: C.small_gicp_align(tgt, src, T0, max_dist=big))]
+    for name, fn in cases:
+        runs = [fn() for _ in range(repeats)]
+        rows.append({"method": name, "time_s": statistics.median(t for _, t in runs),
+                     **C.errors(runs[-1][0], T_gt)})
+    return rows
+
+
+# --------------------------------------------------------------------------- 2. grid
+
+
+def _cells(seeds: int):
+    for seed in range(seeds):
+        for rot in ROTATIONS:
+            yield "se3", rot, 1.0, seed
+            for s in SIM3_SCALES:
+                yield "sim3", rot, s, seed
+
+
+def _methods():
+    return {"splatreg register init=global": dict(init="global"),
+            "splatreg register init=None": dict(init=None)}
+
+
+def grid(sizes, seeds: int) -> list[dict]:
+    from splatreg.synthetic import make_pair
+
+    rows, seen = [], set()
+    for n in sizes:
+        for transform, rot, scale, seed in _cells(seeds):
+            target, source, T_gt = make_pair("asymmetric", n, rotation_deg=rot, scale=scale,
+                                             transform="sim3", noise=0.002, seed=seed)
+            tgt, src = np.asarray(target.means), np.asarray(source.means)
+            diag = C.bbox_diag(tgt)
+            base = dict(n=n, transform=transform, rotation_deg=rot, scale=scale, seed=seed)
+            for name, kw in _methods().items():
+                res, t = _register(target, source, transform=transform, **kw)
+                first = None
+                if (n, transform, name) not in seen:  # first call: compile + run; re-run warm
+                    seen.add((n, transform, name))
+                    first, (res, t) = t, _register(target, source, transform=transform, **kw)
+                err = C.errors(res.T, T_gt)
+                rows.append({**base, "method": name, "time_s": t, "first_s": first, **err,
+                             "success": C.success(err, diag)})
+            T0 = C.centroid_start(tgt, src)
+            for name in PEERS:
+                T, t = _peer(name, tgt, src, T0, 1e3 * diag)
+                err = C.errors(T, T_gt)
+                rows.append({**base, "method": name, "time_s": t, "first_s": None, **err,
+                             "success": C.success(err, diag)})
+            marks = [f"{r['method'].replace('splatreg register ', '')}="
+                     f"{'ok' if r['success'] else 'FAIL'}" for r in rows[-(len(PEERS) + 2):]]
+            print(f"  n={n} {transform} rot={rot:g} scale={scale:g} seed={seed}: "
+                  + ", ".join(marks), flush=True)
+    return rows
+
+
+def grid_summary(rows) -> list[dict]:
+    out = []
+    order = list(_methods()) + list(PEERS)
+    keys = sorted({(r["n"], r["transform"], r["method"]) for r in rows},
+                  key=lambda k: (k[0], k[1], order.index(k[2])))
+    for n, transform, method in keys:
+        sel = [r for r in rows if (r["n"], r["transform"], r["method"]) == (n, transform, method)]
+        line = {"n": n, "transform": transform, "method": method}
+        for rot in ROTATIONS:
+            cell = [r for r in sel if r["rotation_deg"] == rot]
+            line[f"{rot:g}°"] = f"{sum(r['success'] for r in cell)}/{len(cell)}"
+        ok = [r for r in sel if r["success"]]
+        med = lambda k, rs: statistics.median(r[k] for r in rs) if rs else "-"  # noqa: E731
+        line["rot err ° (ok)"] = med("rot_err_deg", ok)
+        line["trans err (ok)"] = med("trans_err", ok)
+        line["scale err (ok)"] = med("scale_err", ok)
+        line["warm s"] = med("time_s", sel)
+        firsts = [r for r in sel if r["first_s"] is not None]
+        line["first s"] = firsts[0]["first_s"] if firsts else "-"
+        line["compile s"] = firsts[0]["first_s"] - firsts[0]["time_s"] if firsts else "-"
+        out.append(line)
+    return out
+
+
+# --------------------------------------------------------------------------- 3. bunny
+
+
+def bunny(pairs) -> list[dict]:
+    from scipy.spatial.transform import Rotation
+
+    from splatreg.residuals import ICP
+
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(15.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    delta[:3, 3] = [0.01, 0.0, 0.0]
+    rows = []
+    for a, b in pairs:
+        if not (C.BUNNY / a).exists():
+            print(f"  skipping bunny ({C.BUNNY / a} missing)")
+            return rows
+        target, source, T_gt = C.bunny_pair(a, b)
+        T0 = delta @ T_gt
+        tgt, src = np.asarray(target.means), np.asarray(source.means)
+        for name, plane in (("splatreg register ICP p2plane", True),
+                            ("splatreg register ICP p2p", False)):
+            kw = dict(init=T0, residuals=[ICP(point_to_plane=plane,
+                                              max_correspondence_distance=0.01)])
+            _, first = _register(target, source, **kw)
+            res, t = _register(target, source, **kw)
+            err = C.errors(res.T, T_gt)
+            rows.append({"pair": f"{a[:-4]}/{b[:-4]}", "method": name, "time_s": t,
+                         "first_s": first, **err, "success": C.success(err, 0, trans_abs=2e-3)})
+        for name in PEERS:
+            T, t = _peer(name, tgt, src, T0, 0.01)
+            err = C.errors(T, T_gt)
+            rows.append({"pair": f"{a[:-4]}/{b[:-4]}", "method": name, "time_s": t, **err,
+                         "success": C.success(err, 0, trans_abs=2e-3)})
+    return rows
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true",
+                    help="5k speed pair, 5k grid, 1 seed, 2 bunny pairs, 2 repeats")
+    ap.add_argument("--n", type=int, default=None, help="speed-target size (20000)")
+    ap.add_argument("--sizes", type=int, nargs="*", default=None)
+    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--skip", nargs="*", default=(), choices=("speed", "grid", "bunny"))
+    ap.add_argument("--out", default=None, help="JSON path (bench/results/register_bench.json)")
+    ap.add_argument("--update", action="store_true",
+                    help="keep the parts of an existing JSON at the output path that are skipped")
+    a = ap.parse_args(argv)
+    n = a.n or (5000 if a.quick else 20000)
+    sizes = a.sizes or ([5000] if a.quick else [5000, 20000, 50000])
+    repeats = a.repeats or (2 if a.quick else 3)
+    path = Path(a.out) if a.out else (
+        Path(__file__).resolve().parent / "results" / "register_bench.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = json.loads(path.read_text()) if a.update and path.exists() else {}
+    out.update({"args": vars(a) | {"n": n, "sizes": sizes, "repeats": repeats}, **C.machine()})
+    print(f"{out['machine']}, {out['cpus']} cpus, load {out['load']:.1f}")
+
+    def save(part):  # after every part, so a long run leaves what it measured
+        out[f"{part}_run"] = {"load_end": C.machine()["load"], "time": time.ctime(),
+                              "args": out["args"]}
+        path.write_text(json.dumps(out, indent=1, default=float))
+
+    if "speed" not in a.skip:
+        out["speed"] = speed(n, repeats)
+        save("speed")
+        print(f"\n## Speed targets: n = {n}, 10 deg start, SE(3), median of {repeats}\n")
+        print(C.markdown(out["speed"], ["method", "first_s", "compile_s", "time_s", "prepare_s",
+                                        "solve_s", "iters", "rot_err_deg", "trans_err"]))
+    if "grid" not in a.skip:
+        print("\nknown-transform grid:")
+        kept = [r for r in out.get("grid", []) if r["n"] not in sizes]  # --update: other sizes
+        out["grid"] = kept + grid(sizes, a.seeds)
+        out["grid_summary"] = grid_summary(out["grid"])
+        save("grid")
+    if out.get("grid"):  # rows kept by --update are summarised again
+        out["grid_summary"] = grid_summary(out["grid"])
+        print(f"\n## Known-transform grid: successes per rotation, {a.seeds} seed(s) "
+              "(Sim(3): 3 scales per rotation)\n")
+        print(C.markdown(out["grid_summary"], list(out["grid_summary"][0])))
+    if "bunny" not in a.skip:
+        out["bunny"] = bunny(BUNNY_PAIRS[:2] if a.quick else BUNNY_PAIRS)
+        print("\n## Stanford bunny: 15 deg + 1 cm start, 1 cm correspondence cap\n")
+        print(C.markdown(out["bunny"], ["pair", "method", "success", "rot_err_deg", "trans_err",
+                                        "time_s", "first_s"]))
+        save("bunny")
+    path.write_text(json.dumps(out, indent=1, default=float))
+    print(f"\nwrote {path}")
+
+
+if __name__ == "__main__":
+    main()
