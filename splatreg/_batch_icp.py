@@ -16,13 +16,10 @@ the multi-tier hash search.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
 from splatreg import _tiled_nn as tn
-from splatreg.core import lie
 from splatreg.residuals import ICP
-from splatreg.residuals.base import plane_jacobian, point_jacobian
 from splatreg.residuals.icp import ICPState, _select
 
 __all__ = ["TiledICP", "with_tiled_search", "plain_residuals"]
@@ -51,19 +48,12 @@ class TiledICP(ICP):
         return eqx.tree_at(lambda s: (s.index, s.source_points, s.source_mask), st,
                            (tiles, sp, sm))
 
+    def _search(self, index, q):
+        return tn.tiled_nearest(index, q)
+
     def _eval(self, T, state: ICPState, dof: int):
-        sR = T[:3, :3]
-        p = state.source_points
-        q = lie.act(T, p)
-        idx, dist = tn.tiled_nearest(state.index, jax.lax.stop_gradient(q))
-        y = state.target_points[idx]
-        if self.point_to_plane:
-            nrm = state.target_normals[idx]
-            r = jnp.sum(nrm * (q - y), -1, keepdims=True)
-            J = plane_jacobian(sR, p, nrm, dof) if dof else None
-        else:
-            r = q - y
-            J = point_jacobian(sR, p, dof) if dof else None
+        # all rows at once: the tiled search wants every query, in kd order
+        r, J, dist = self._correspond(T, state.source_points, state, dof)
         return _select(r, dist, state), J
 
 

@@ -118,24 +118,28 @@ class ICP(PreparedResidual):
         trim = None if self.trim is None else jnp.asarray(self.trim, dt)
         return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, chunk=quality.jac_row_chunk)
 
-    def _eval(self, T, state: ICPState, dof: int):
+    def _search(self, index, q):
+        """Nearest target anchor of each query: ``(idx (Q,), dist (Q,))``."""
+        return nearest(index, q)
+
+    def _correspond(self, T, p, state: ICPState, dof: int):
+        """Rows, Jacobian (``dof`` columns, or None when 0) and match distance of sources ``p``."""
         sR = T[:3, :3]
-        p2l = self.point_to_plane
+        q = lie.act(T, p)
+        idx, dist = self._search(state.index, jax.lax.stop_gradient(q))
+        y = state.target_points[idx]
+        if self.point_to_plane:
+            nrm = state.target_normals[idx]
+            r = jnp.sum(nrm * (q - y), -1, keepdims=True)
+            J = plane_jacobian(sR, p, nrm, dof) if dof else None
+        else:
+            r = q - y
+            J = point_jacobian(sR, p, dof) if dof else None
+        return r, J, dist
 
-        def block(p):
-            q = lie.act(T, p)
-            idx, dist = nearest(state.index, jax.lax.stop_gradient(q))
-            y = state.target_points[idx]
-            if p2l:
-                nrm = state.target_normals[idx]
-                r = jnp.sum(nrm * (q - y), -1, keepdims=True)
-                J = plane_jacobian(sR, p, nrm, dof) if dof else None
-            else:
-                r = q - y
-                J = point_jacobian(sR, p, dof) if dof else None
-            return r, J, dist
-
-        r, J, dist = map_rows(block, (state.source_points,), state.chunk)
+    def _eval(self, T, state: ICPState, dof: int):
+        r, J, dist = map_rows(lambda p: self._correspond(T, p, state, dof),
+                              (state.source_points,), state.chunk)
         return _select(r, dist, state), J
 
     def rows(self, T, state: ICPState) -> Rows:
