@@ -17,7 +17,7 @@ import numpy as np
 
 from splatreg._feature_refine import Cloud
 from splatreg.core.types import Frame, Gaussians, validate_points
-from splatreg.geometry.fpfh import fpfh_features, radius_neighbours
+from splatreg.geometry.fpfh import fpfh_features
 from splatreg.geometry.normals import estimate_anchor_normals
 
 _FPFH_RADIUS, _FPFH_MAX_NN, _NORMAL_KNN = 5.0, 100, 12  # in voxels / neighbours
@@ -144,10 +144,39 @@ def _fpfh_padded(cloud: Cloud, m: int, voxel: float):
     """FPFH of the ``m`` real keypoints of a padded cloud (radius ``5 voxel``, <= 100
     neighbours), zero rows for the padding. Every query runs on the padded shapes, so one
     compiled search serves every cloud of a bucket."""
-    idx, mask = radius_neighbours(cloud.points, _FPFH_RADIUS * voxel, max_nn=_FPFH_MAX_NN,
-                                  index=cloud.index)
-    mask[m:] = False
-    return fpfh_features(cloud.points, cloud.normals, jnp.asarray(idx), jnp.asarray(mask))
+    valid = jnp.arange(cloud.points.shape[0]) < m
+    idx, mask = _radius_table(cloud.points, valid, jnp.asarray(_FPFH_RADIUS * voxel,
+                                                               cloud.points.dtype))
+    return fpfh_features(cloud.points, cloud.normals, idx, mask)
+
+
+@jax.jit
+def _radius_table(points, valid, radius):
+    """``(B, 100)`` neighbour table of every keypoint among the valid ones: the nearest (at most
+    ``_FPFH_MAX_NN``) within ``radius``, nearest first (ties: lower index first), the point
+    itself excluded; empty slots point at the row itself and are masked. Exact brute force on
+    device, in row blocks of 256 (keypoint clouds hold at most a few thousand points), with a
+    fixed width so one compiled program serves every cloud of a bucket. The same table as
+    :func:`splatreg.geometry.fpfh.radius_neighbours` up to that width's padding."""
+    b = points.shape[0]
+    rows = jnp.arange(b)
+    r2 = radius * radius
+
+    def block(xs):
+        p, i, ok = xs
+        d2 = jnp.sum((p[:, None, :] - points[None, :, :]) ** 2, -1)
+        keep = ok[:, None] & valid[None, :] & (d2 <= r2) & (i[:, None] != rows[None, :])
+        neg, idx = jax.lax.top_k(jnp.where(keep, -d2, -jnp.inf), _FPFH_MAX_NN)
+        mask = neg > -jnp.inf
+        return jnp.where(mask, idx, i[:, None]).astype(jnp.int32), mask
+
+    blk = 256
+    pad = -b % blk
+    xs = (jnp.pad(points, ((0, pad), (0, 0))), jnp.pad(rows, (0, pad)),
+          jnp.pad(valid, (0, pad)))
+    xs = jax.tree_util.tree_map(lambda x: x.reshape((-1, blk) + x.shape[1:]), xs)
+    idx, mask = jax.lax.map(block, xs)
+    return idx.reshape(-1, _FPFH_MAX_NN)[:b], mask.reshape(-1, _FPFH_MAX_NN)[:b]
 
 
 class _Keys(NamedTuple):

@@ -203,3 +203,26 @@ def test_fast_gate_through_register_lm():
         res = register(tgt, src, init="fast")
         ok += _err(res.T, T_gt)["rot_deg"] < 1.0
     assert ok >= 19
+
+
+@pytest.mark.parametrize("n_valid", [300, 512])
+def test_keypoint_radius_table_matches_the_radius_search(n_valid):
+    """The on-device FPFH neighbour table (nearest <= 100 within the radius, padding rows and
+    columns masked) equals geometry.fpfh.radius_neighbours on the real keypoints."""
+    import jax.numpy as jnp
+
+    from splatreg._feature_prep import _FPFH_MAX_NN, _radius_table
+    from splatreg.geometry.fpfh import radius_neighbours
+
+    rng = np.random.default_rng(n_valid)
+    b, r = 512, 1.0
+    pts = rng.uniform(-1, 1, (b, 3))
+    pts[n_valid:] = pts[0]  # padding rows sit on a real keypoint and must stay invisible
+    idx, mask = (np.asarray(a) for a in _radius_table(jnp.asarray(pts), jnp.arange(b) < n_valid,
+                                                       jnp.asarray(r)))
+    ref_idx, ref_mask = radius_neighbours(pts[:n_valid], r, max_nn=_FPFH_MAX_NN)
+    assert idx.shape == (b, _FPFH_MAX_NN) and not mask[n_valid:].any()
+    assert mask.sum(1).max() == _FPFH_MAX_NN  # dense enough that the cap is exercised
+    for i in range(n_valid):
+        assert list(idx[i][mask[i]]) == list(ref_idx[i][ref_mask[i]]), i
+    assert np.all(idx[~mask] == np.broadcast_to(np.arange(b)[:, None], idx.shape)[~mask])
