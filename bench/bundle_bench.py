@@ -32,10 +32,14 @@ import argparse
 import json
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "stanford_bunny"
 # indices in bun.conf order: bun000 bun045 bun090 bun180 bun270 top2 top3 bun315 chin ear_back
@@ -55,19 +59,9 @@ def read_scan(name: str) -> np.ndarray:
 
 
 def read_conf() -> dict:
-    """``{name: T}`` scan -> world: ``p_world = R(q)^T p + t`` with q = (x, y, z, w)."""
-    from scipy.spatial.transform import Rotation
-
-    out = {}
-    for line in open(DATA / "bun.conf"):
-        tok = line.split()
-        if tok and tok[0] == "bmesh":
-            v = [float(x) for x in tok[2:9]]
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat(v[3:]).as_matrix().T
-            T[:3, 3] = v[:3]
-            out[tok[1][:-4]] = T
-    return out
+    """``{name: T}`` scan -> world (bun.conf, read by :func:`_common.bunny_poses`), keyed
+    without the ``.ply`` suffix."""
+    return {name[:-4]: T for name, T in C.bunny_poses().items()}
 
 
 def thin(p: np.ndarray, n: int) -> np.ndarray:

@@ -26,11 +26,15 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
 
 from splatreg.align_features import FeaturesUnavailable, feature_align, robust_feature_align
 from splatreg.synthetic import make_pair, pose_error
@@ -107,15 +111,7 @@ METHODS = {
 def _bunny_pairs(n_pairs, rng):
     import open3d as o3d
 
-    conf = {}
-    for line in (DATA / "bun.conf").read_text().splitlines():
-        f = line.split()
-        if f and f[0] == "bmesh":
-            t, q = np.array(f[2:5], float), np.array(f[5:9], float)
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat(q).as_matrix().T
-            T[:3, 3] = t
-            conf[f[1]] = T
+    conf = C.bunny_poses()
     names = [("bun000.ply", "bun045.ply"), ("bun000.ply", "bun315.ply"),
              ("bun045.ply", "bun090.ply"), ("bun270.ply", "bun315.ply")][:n_pairs]
     for a, b in names:

@@ -94,13 +94,7 @@ def _string_init(init, target, source, transform, norm):
 
 
 def _feature_init(init, tn, sn, transform):
-    try:
-        from splatreg import align_features as af
-    except ImportError as e:  # the feature module is an optional part of the package
-        raise NotImplementedError(
-            f"init={init!r} needs splatreg.align_features, which is not available ({e}); "
-            "use init='global' or a 4x4 matrix"
-        ) from e
+    from splatreg import align_features as af  # core dependencies only: always importable
     t0 = time.perf_counter()
     if init == "fast":
         try:

@@ -38,10 +38,10 @@ import numpy as np
 from splatreg.core import lie
 from splatreg.residuals.base import resolve_robust
 from splatreg.solvers.base import (
-    Objective, _robust_scale, evaluate, prepare_objective, prepared_dtype, tangent_scale,
+    Objective, _robust_scale, evaluate, tangent_scale,
 )
 from splatreg.solvers.lm import (
-    LMResult, _check_max_iters, _covariance, initial_pose, lm_info, run_lm,
+    LMResult, _covariance, lm_info, prepare_run, run_lm,
 )
 
 __all__ = ["solve", "BACKENDS", "UnsupportedBackendError", "whitened_residuals",
@@ -154,12 +154,9 @@ _ENGINE_REASONS = ("converged", "max_iters", "nonfinite")
 def _run_engine(core, name, residuals, target, source, T0, *, transform, max_iters, quality,
                 target_mask, source_mask, tols):
     t0 = time.perf_counter()
-    objective, q = prepare_objective(residuals, target, source, transform=transform,
-                                     quality=quality, target_mask=target_mask,
-                                     source_mask=source_mask)
-    dtype = prepared_dtype(objective)
-    T0 = initial_pose(T0, dtype)
-    iters = _check_max_iters(max_iters, q.max_iters)
+    objective, q, dtype, T0, iters = prepare_run(
+        residuals, target, source, T0, transform=transform, max_iters=max_iters,
+        quality=quality, target_mask=target_mask, source_mask=source_mask)
     jax.block_until_ready(objective)
     t1 = time.perf_counter()
     floor = 10 * float(jnp.finfo(dtype).eps)  # finer tolerances are unreachable in this dtype

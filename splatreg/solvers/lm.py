@@ -333,6 +333,17 @@ def _check_max_iters(max_iters, default: int) -> int:
     return int(max_iters)
 
 
+def prepare_run(residuals, target, source, T0, *, transform, max_iters, quality, target_mask,
+                source_mask):
+    """The host-side prologue every engine shares: ``(objective, quality config, dtype, T0,
+    iteration cap)`` with ``T0`` validated and cast, ``max_iters`` defaulted from the quality."""
+    objective, q = prepare_objective(residuals, target, source, transform=transform,
+                                     quality=quality, target_mask=target_mask,
+                                     source_mask=source_mask)
+    dtype = prepared_dtype(objective)
+    return objective, q, dtype, initial_pose(T0, dtype), _check_max_iters(max_iters, q.max_iters)
+
+
 def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,
            quality="full", solver: Solver | None = None, target_mask=None, source_mask=None,
            xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None):
@@ -367,12 +378,9 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         ValueError: bad residuals, inputs, transform, quality, ``T0`` or ``max_iters``.
     """
     t0 = time.perf_counter()
-    objective, q = prepare_objective(residuals, target, source, transform=transform,
-                                     quality=quality, target_mask=target_mask,
-                                     source_mask=source_mask)
-    dtype = prepared_dtype(objective)
-    T0 = initial_pose(T0, dtype)
-    iters = _check_max_iters(max_iters, q.max_iters)
+    objective, q, dtype, T0, iters = prepare_run(
+        residuals, target, source, T0, transform=transform, max_iters=max_iters,
+        quality=quality, target_mask=target_mask, source_mask=source_mask)
     params = lm_params(dtype, xtol=xtol, ftol=ftol, gtol=gtol, lambda_init=lambda_init)
     stride = _check_coarse(coarse, objective)
     jax.block_until_ready(objective)
