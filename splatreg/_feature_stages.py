@@ -238,25 +238,31 @@ def _features(ks, kt, v, fr, key, args, opts):
         T, info = _from_seeds(None, ks, kt, v, fr, opts, args["with_scale"], "features")
         info["feature"] = dict(e.stats, **info["feature"], note=str(e))
         return T, info
-    seeds = _distinct_seeds(coarse.poses, coarse.score, opts["n_seeds"], opts)
-    best = _HostPoses.of(coarse.best)  # the refitted winner replaces its raw 3-point solve
-    seeds = _cat(best, seeds.take(np.arange(1, opts["n_seeds"])))
-    T, info = _from_seeds(seeds, ks, kt, v, fr, opts, args["with_scale"], "features")
+    T, info = _from_seeds(_ransac_seeds(coarse, opts), ks, kt, v, fr, opts, args["with_scale"],
+                          "features")
     info["feature"] = dict(coarse.stats, **info["feature"])
     return T, info
 
 
+def _ransac_seeds(coarse: _Coarse, opts: dict) -> _HostPoses:
+    """The refitted RANSAC winner (replacing its raw 3-point solve), then the next best
+    pairwise-distinct hypotheses: ``n_seeds`` poses in all."""
+    seeds = _distinct_seeds(coarse.poses, coarse.score, opts["n_seeds"], opts)
+    return _cat(_HostPoses.of(coarse.best), seeds.take(np.arange(1, opts["n_seeds"])))
+
+
 def _from_seeds(seeds, ks, kt, v, fr, opts, with_scale: bool, name: str):
     """Refine + decide over ``seeds`` (padded by repetition to ``n_seeds``); the basin sweep
-    joins when ``opts["sweep"]`` is True, or ``"auto"`` and the seeds are missing or leave the
-    pose ambiguous / poorly overlapping."""
+    joins when ``opts["sweep"]`` is True, or ``"auto"`` and the seeds are missing, are a single
+    hypothesis (nothing to test it against) or leave the pose ambiguous / poorly overlapping."""
     path, sweep, parts = name, opts["sweep"], []
     ks, kt = _with_tables(ks, kt, v)
+    lone = seeds is not None and seeds.s.shape[0] < 2
     if seeds is not None:
         seeds = seeds.take(np.resize(np.arange(seeds.s.shape[0]), opts["n_seeds"]))
         parts.append(_refine(seeds, ks, kt, v, opts, with_scale))
         best, diag = _decide(parts[0], ks, kt, opts)
-    if sweep is True or (sweep == "auto" and (not parts or diag["ambiguous"])):
+    if sweep is True or (sweep == "auto" and (not parts or lone or diag["ambiguous"])):
         path = f"{name}+sweep" if parts else "sweep"
         parts.append(_refine(_sweep_seeds(ks, kt, v, opts), ks, kt, v, opts, with_scale))
         merged = _Refined(_cat(*(p.poses for p in parts)),
@@ -311,8 +317,10 @@ def _learned(model, prep: _Prepared, key, opts, with_scale, args):
         raise FeaturesUnavailable(f"the correspondence model returned {n_corr} usable matches")
     out = _ransac(key, P, Q, valid, n_corr, v, args["edge_tol"], args["n_draw"],
                   args["n_hypotheses"], with_scale)
-    seeds = _HostPoses.of((out["R_best"][None], out["t_best"][None], out["s_best"][None]))
-    T, info = _from_seeds(seeds, ks, kt, v, fr, opts, with_scale, "learned")
+    coarse = _Coarse(Poses(out["R"], out["t"], out["s"]), out["score"],
+                     Poses(out["R_best"][None], out["t_best"][None], out["s_best"][None]), {})
+    T, info = _from_seeds(_ransac_seeds(coarse, opts), ks, kt, v, fr, opts, with_scale,
+                          "learned")
     info["feature"] = dict(n_correspondences=n_corr, inliers=int(out["inliers_best"]),
                            **info["feature"])
     return T, info

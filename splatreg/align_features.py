@@ -16,7 +16,9 @@ mapping SOURCE points into the TARGET frame (the convention of :func:`splatreg.a
   point-to-plane ICP of :mod:`splatreg._feature_refine` and scored by their truncated overlap
   RMS. The best is returned with honest diagnostics (below).
 * :func:`robust_feature_align` (``init="robust"``): Open3D's FPFH + RANSAC (seeded, on the same
-  auto-sized voxels) as the seed, refined and diagnosed like ``"features"``.
+  auto-sized voxels) as the first seed, joined by the distinct hypotheses of our own FPFH +
+  RANSAC, all refined, scored and diagnosed together like ``"features"`` (a lone Open3D pose
+  could not be tested against anything, and on partial overlaps it can sit in a wrong basin).
 * :func:`learned_feature_align` (``init="learned"``): a learned correspondence model
   (:class:`CorrespondenceModel`) supplies correspondences for the same RANSAC + refine. The
   reference's pretrained GeoTransformer weights cannot be shipped or fetched, so without a
@@ -43,7 +45,9 @@ covers less than ``min_fitness`` of the smaller cloud; ``info["confidence"]`` in
 the score margin ``1 - best / runner_up`` times the overlap fitness; ``info["feature"]`` holds the
 keypoint, correspondence and inlier counts. A pose the geometry cannot pin down (a symmetric
 object, a crop that removed the disambiguating part) comes back flagged, never as a confident
-answer.
+answer. Every path decides among several distinct hypotheses; where only one exists (no
+descriptor consensus of our own, or ``n_seeds=1``), ``sweep="auto"`` adds the basin sweep so
+the runner-up test has alternatives to read.
 """
 
 from __future__ import annotations
@@ -60,7 +64,8 @@ from splatreg._feature_prep import (
     voxel_downsample,  # noqa: F401  (re-exported)
 )
 from splatreg._feature_stages import (
-    _INLIER, _coarse, _fast, _features, _from_seeds, _learned, _poses_from_matrix,
+    _INLIER, _cat, _coarse, _fast, _features, _from_seeds, _learned, _poses_from_matrix,
+    _ransac_seeds,
 )
 
 __all__ = [
@@ -234,8 +239,38 @@ def _open3d_seed(o3d, tn, sn, v: float, seed: int, with_scale: bool):
     if not np.isfinite(T).all() or not np.linalg.det(T[:3, :3]) > 0:
         raise FeaturesUnavailable("Open3D RANSAC returned no valid transform")
     return T, dict(open3d_fitness=float(res.fitness), open3d_inlier_rmse=float(res.inlier_rmse),
-                   n_correspondences=len(res.correspondence_set),
-                   n_keypoints=(len(pt.points), len(ps.points)))
+                   open3d_correspondences=len(res.correspondence_set),
+                   open3d_keypoints=(len(pt.points), len(ps.points)))
+
+
+_RANSAC_DEFAULTS = dict(ratio=0.9, n_hypotheses=4096, n_draw=16384, edge_tol=0.1)
+
+
+def _robust_seeds(o3d, prep, seed: int, with_scale: bool, opts: dict):
+    """The hypotheses of ``init="robust"``: Open3D's RANSAC transform first, then the refitted
+    winner and distinct runners-up of our own FPFH + batched RANSAC (``n_seeds`` in all), so the
+    decision has alternatives to test the Open3D pose against. Either source may be missing
+    (``None`` when both are); ``(seeds, stats)``."""
+    fr, v, tn, sn, kt, ks = prep
+    parts, stats, notes = [], {}, []
+    try:
+        T0, o3d_stats = _open3d_seed(o3d, tn, sn, v, seed, with_scale)
+        parts.append(_poses_from_matrix(T0))
+        stats.update(o3d_stats)
+    except FeaturesUnavailable as e:
+        notes.append(str(e))
+    try:
+        coarse = _coarse(ks, kt, v, _key(seed), with_scale=with_scale, **_RANSAC_DEFAULTS)
+        parts.append(_ransac_seeds(coarse, opts))
+        stats.update(coarse.stats)
+    except FeaturesUnavailable as e:
+        stats.update(e.stats)
+        notes.append(str(e))
+    if notes:
+        stats["note"] = "; ".join(notes)
+    if not parts:
+        return None, stats
+    return _cat(*parts).take(np.arange(min(opts["n_seeds"], sum(p.s.size for p in parts)))), stats
 
 
 def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 0,
@@ -249,12 +284,20 @@ def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 
     ``registration_ransac_based_on_feature_matching`` (mutual filter, edge-length 0.9 and
     distance checkers, 100k iterations; seeded with ``o3d.utility.random.seed(seed)``; Open3D
     runs RANSAC multi-threaded, so unlike ``"fast"`` / ``"features"`` repeats may differ
-    slightly). Its transform seeds the same refine and diagnostics as
-    ``feature_align(mode="features")`` (``options``: ``refine_iters``, ``gap_deg``,
-    ``gap_trans``, ``ambiguity_ratio``, ``min_fitness``, ``sweep_*``).
+    slightly). Its transform is the first of ``n_seeds`` hypotheses; the others are the refitted
+    winner and distinct runners-up of our own FPFH + batched RANSAC (``feature_align``'s
+    defaults, same ``seed``). All of them go through the refine and the winner / runner-up
+    decision of ``feature_align(mode="features")``, so an Open3D pose in a wrong basin either
+    loses to a better-overlapping one or comes back ``ambiguous`` (``options``:
+    ``n_seeds``, ``refine_iters``, ``gap_deg``, ``gap_trans``, ``ambiguity_ratio``,
+    ``min_fitness``, ``sweep_*``). If either source yields nothing the other one seeds alone
+    (``info["feature"]["note"]`` says why); a single hypothesis, or none, brings in the basin
+    sweep under ``sweep="auto"``.
 
     Returns ``(T, info)`` like :func:`feature_align`, ``info["path"] = "robust"`` (or
-    ``"robust+sweep"``) and the Open3D fitness / inlier RMSE in ``info["feature"]``.
+    ``"robust+sweep"``); ``info["feature"]`` has our descriptor counts (as ``"features"``) and
+    Open3D's ``open3d_fitness``, ``open3d_inlier_rmse``, ``open3d_correspondences`` and
+    ``open3d_keypoints`` (target, source).
 
     Raises:
         ImportError: Open3D is not installed (``pip install "splatreg[open3d]"``).
@@ -264,14 +307,10 @@ def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 
     _check(transform)
     t0 = time.perf_counter()
     opts = _options(sweep, **options)
-    fr, v, tn, sn, kt, ks = _prepare(target, source, transform, voxel, n_keypoints,
-                                     describe=False)
+    prep = _prepare(target, source, transform, voxel, n_keypoints)
+    fr, v, _, _, kt, ks = prep
     with_scale = transform == "sim3"
-    try:
-        T0, stats = _open3d_seed(o3d, tn, sn, v, seed, with_scale)
-        seeds = _poses_from_matrix(T0)
-    except FeaturesUnavailable as e:
-        seeds, stats = None, dict(note=str(e))
+    seeds, stats = _robust_seeds(o3d, prep, seed, with_scale, opts)
     T, info = _from_seeds(seeds, ks, kt, v, fr, opts, with_scale, "robust")
     info["feature"] = dict(stats, **info["feature"], voxel=v * fr.Lt, scale_prior=fr.Lt / fr.Ls)
     info.update(scale=float(np.cbrt(np.linalg.det(T[:3, :3]))), time_s=time.perf_counter() - t0)
@@ -286,8 +325,9 @@ def learned_feature_align(target, source, *, transform: str = "se3", seed=0,
 
     ``model`` is any :class:`CorrespondenceModel` (the seam: wrap GeoTransformer, a JAX or torch
     network, ...). It receives both normalised clouds (module docstring) and its weighted
-    matches feed :func:`splatreg.ransac.ransac_hypotheses`; the winner seeds the same refine and
-    diagnostics as ``feature_align(mode="features")`` (``options`` as there).
+    matches feed :func:`splatreg.ransac.ransac_hypotheses`; the refitted winner and the distinct
+    runners-up (``n_seeds`` in all) seed the same refine and diagnostics as
+    ``feature_align(mode="features")`` (``options`` as there).
 
     The reference's default, pretrained GeoTransformer 3DMatch weights, cannot be shipped or
     downloaded here, so with ``model=None`` this logs a note and falls back to

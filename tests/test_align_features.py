@@ -142,6 +142,48 @@ def test_robust_registers_and_diagnoses():
     assert info["path"].startswith("robust") and "open3d_fitness" in info["feature"]
 
 
+@pytest.mark.parametrize("crop, seed, rotation", [
+    (0.5, 6, lambda: Rotation.random(random_state=206).as_matrix()),
+    (0.5, 5, lambda: random_rotation(45)),
+    (0.7, 3, lambda: Rotation.random(random_state=203).as_matrix()),
+])
+def test_robust_partial_overlap_is_never_wrong_and_unflagged(crop, seed, rotation):
+    """Issue 5: on these crops Open3D's RANSAC lands in a flipped basin (the Open3D-only robust
+    path returned it 175-180 degrees off and unflagged). Tested against our own distinct RANSAC
+    hypotheses, that pose now loses or is flagged; either way a distinct runner-up was read."""
+    pytest.importorskip("open3d")
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=rotation(), crop=crop, seed=seed)
+    T, info = robust_feature_align(tgt, src)
+    e = _err(T, T_gt)["rot_deg"]
+    assert e < 2.0 or info["ambiguous"], (e, info["score"], info["runner_up_score"])
+    assert np.isfinite(info["runner_up_score"]) and info["n_candidates"] >= 8
+    assert {"n_correspondences", "inliers", "open3d_correspondences"} <= set(info["feature"])
+
+
+@pytest.mark.parametrize("transform, scale", [("se3", 1.0), ("sim3", 1.3)])
+def test_robust_full_overlap_succeeds_unflagged(transform, scale):
+    """The extra hypotheses must not flag clearly-correct cells."""
+    pytest.importorskip("open3d")
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(21), scale=scale,
+                               transform=transform, seed=8)
+    T, info = robust_feature_align(tgt, src, transform=transform)
+    e = _err(T, T_gt)
+    assert e["rot_deg"] < 1.0 and e["scale_err"] < 0.01 and not info["ambiguous"], e
+    assert info["path"] == "robust" and info["confidence"] > 0.3
+
+
+def test_robust_single_hypothesis_brings_in_the_sweep():
+    """With ``n_seeds=1`` only the Open3D pose is left: nothing to test it against, so the
+    basin sweep joins under ``sweep="auto"`` (and not with ``sweep=False``)."""
+    pytest.importorskip("open3d")
+    tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(22), seed=9)
+    T, info = robust_feature_align(tgt, src, n_seeds=1)
+    assert info["path"] == "robust+sweep" and info["n_candidates"] > 1
+    assert _err(T, T_gt)["rot_deg"] < 2.0 or info["ambiguous"]
+    _, info = robust_feature_align(tgt, src, n_seeds=1, sweep=False)
+    assert info["path"] == "robust" and info["n_candidates"] == 1
+
+
 def test_robust_without_open3d_raises_import_error_naming_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "open3d", None)
     pts = np.zeros((100, 3), np.float32)
