@@ -51,6 +51,9 @@ class TiledICP(ICP):
     def _search(self, index, q):
         return tn.tiled_nearest(index, q)
 
+    def match_key(self, state: ICPState):
+        return None  # every iteration searches the kd-tiles afresh
+
     def _eval(self, T, state: ICPState, dof: int):
         # all rows at once: the tiled search wants every query, in kd order
         r, J, dist = self._correspond(T, state.source_points, state, dof)

@@ -99,7 +99,7 @@ def orient_away_from(points, normals, center):
 
 
 def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = "propagate",
-                            return_neighbours: bool = False):
+                            return_neighbours: bool = False, neighbours=None):
     """Outward unit normals for a set of anchors by k-NN PCA (see the module docstring).
 
     Args:
@@ -112,6 +112,8 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
         closed shapes) or ``"centroid"`` (each normal away from the centroid).
 
       return_neighbours: also return the neighbour lists the PCA used.
+      neighbours: optional precomputed ``(M, >= knn)`` int k-NN lists of these points (nearest
+        first, each point itself first); the first ``knn`` columns replace the search.
 
     Returns:
       ``(M, 3)`` unit normals (a JAX array) in ``points``' floating dtype; with
@@ -131,7 +133,7 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
     pts_j = jnp.asarray(pts)
     m = int(pts_j.shape[0])
     k = min(knn, m)
-    idx = _neighbours(pts_j, k, index)
+    idx = _neighbours(pts_j, k, index) if neighbours is None else _given(neighbours, m, k)
     normals = pca_normals(pts_j, jnp.asarray(idx))
     if orient == "centroid":
         normals = orient_away_from(pts_j, normals, jnp.mean(pts_j, axis=0))
@@ -142,6 +144,13 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
     return (normals, idx) if return_neighbours else normals
 
 
+def _given(neighbours, m: int, k: int) -> np.ndarray:
+    idx = np.asarray(neighbours)
+    if idx.ndim != 2 or idx.shape[0] != m or idx.shape[1] < k:
+        raise ValueError(f"neighbours: expected ({m}, >= {k}) k-NN lists, got {idx.shape}")
+    return np.asarray(idx[:, :k], np.int64)
+
+
 def _neighbours(pts, k: int, index) -> np.ndarray:
     """``(M, k)`` int64 k-nearest-neighbour indices of every point among the points."""
     if index is not None:
@@ -150,7 +159,7 @@ def _neighbours(pts, k: int, index) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     p = np.asarray(pts, np.float64)
-    _, idx = cKDTree(p).query(p, k=k)
+    _, idx = cKDTree(p).query(p, k=k, workers=-1)
     return np.asarray(idx, np.int64).reshape(len(p), k)
 
 

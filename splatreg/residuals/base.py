@@ -333,6 +333,22 @@ def sample_rows(points, mask, n_points, seed: int = 0):
     return points[idx], mask[idx]
 
 
+@jax.jit
+def spatial_order(points, mask):
+    """Permutation putting the valid rows first, along a Hilbert curve over their bounding box."""
+    from splatreg import _grid
+
+    lo = jnp.min(jnp.where(mask[:, None], points, jnp.inf), 0)
+    hi = jnp.max(jnp.where(mask[:, None], points, -jnp.inf), 0)
+    ok = jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi))
+    lo, ext = jnp.where(ok, lo, 0), jnp.where(ok, jnp.max(hi - lo), 1)
+    top = (1 << _grid._ORDER_BITS) - 1
+    c = jnp.floor((points - lo) * (top / jnp.maximum(ext, jnp.finfo(points.dtype).tiny)))
+    c = jnp.clip(jnp.where(jnp.isfinite(c), c, 0), 0, top).astype(jnp.int32)
+    code = jnp.where(mask, _grid.hilbert_codes(c), 1 << (3 * _grid._ORDER_BITS))
+    return _grid.sort_perm(code, 3 * _grid._ORDER_BITS + 1)
+
+
 def point_jacobian(sR, p, dof: int):
     """``d(T Exp(delta) p)/d delta = sR [I, -[p]x, p]`` for source points ``p (n, 3)``:
     ``(n, 3, dof)`` (dof 6 drops the scale column)."""
@@ -374,36 +390,58 @@ def map_rows(fn, arrays, chunk: int):
     return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:n], out)
 
 
-def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
-                   return_neighbours: bool = False):
-    """Unit normals of the valid rows of ``points`` (k-NN PCA over valid rows only, so padding
-    never enters a neighbourhood); padded rows get ``+z``. Shell-level (runs once per solve).
-
-    With ``return_neighbours`` also returns the ``(M, min(knn, M))`` int32 k-NN lists the PCA
-    used (each valid row's nearest valid rows, itself first; padded rows list padded rows).
-    """
-    from splatreg.geometry.normals import estimate_anchor_normals
-
-    m = np.asarray(mask, bool)
-    if m.all():
-        out = estimate_anchor_normals(points, knn=knn, orient=orient,
-                                      return_neighbours=return_neighbours)
-        return (out[0], jnp.asarray(out[1], jnp.int32)) if return_neighbours else out
+def _parked(points, m: np.ndarray) -> np.ndarray:
+    """``points`` with the padded rows parked far away on a line, so they never enter a real
+    neighbourhood (the kernels then see one shape per bucket)."""
+    pts = np.asarray(points)
     valid = np.flatnonzero(m)
     if valid.size == 0:
         raise ValueError("target_mask: no valid target points")
-    # Park the padded rows far away on a line (so they never enter a real neighbourhood) and
-    # estimate on the full, bucketed shape: the compiled kernels then see one shape per bucket.
-    pts = np.asarray(points)
+    if valid.size == m.size:
+        return pts
     lo, hi = pts[valid].min(0), pts[valid].max(0)
     ext = float(np.max(hi - lo)) or 1.0
     pad = np.flatnonzero(~m)
     parked = pts.copy()
     parked[pad] = hi + 10.0 * ext
     parked[pad, 0] += ext * np.arange(1, pad.size + 1)
-    normals, nb = estimate_anchor_normals(jnp.asarray(parked), knn=knn, orient=orient,
-                                          return_neighbours=True)
-    normals = _plus_z_where_padded(normals, jnp.asarray(m))
+    return parked
+
+
+def anchor_knn(points, mask, k: int):
+    """Exact k-NN lists of every row among the rows: ``(ids int32 (M, k'), dist (M, k'))``,
+    ``k' = min(k, M)``, nearest first (each valid row lists itself first, then its nearest valid
+    rows; padded rows, parked far away, come after every valid one). Host-side (cKDTree on all
+    cores), once per target; shared by the normal estimation and the warm correspondence search
+    (:mod:`splatreg._warm_nn`) through the :class:`TargetCache`."""
+    from scipy.spatial import cKDTree
+
+    m = np.asarray(mask, bool)
+    pts = np.asarray(_parked(points, m), np.float64)
+    kk = min(int(k), pts.shape[0])
+    d, i = cKDTree(pts).query(pts, k=kk, workers=-1)
+    dt = np.dtype(jnp.asarray(points).dtype)
+    return (jnp.asarray(np.reshape(i, (-1, kk)).astype(np.int32)),
+            jnp.asarray(np.reshape(d, (-1, kk)).astype(dt)))
+
+
+def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
+                   return_neighbours: bool = False, neighbours=None):
+    """Unit normals of the valid rows of ``points`` (k-NN PCA over valid rows only, so padding
+    never enters a neighbourhood); padded rows get ``+z``. Shell-level (runs once per solve).
+
+    ``neighbours``: optional lists from :func:`anchor_knn` (same points, mask and ``>= knn``
+    columns), reused instead of a new search. With ``return_neighbours`` also returns the
+    ``(M, min(knn, M))`` int32 k-NN lists the PCA used (each valid row's nearest valid rows,
+    itself first; padded rows list padded rows).
+    """
+    from splatreg.geometry.normals import estimate_anchor_normals
+
+    m = np.asarray(mask, bool)
+    normals, nb = estimate_anchor_normals(jnp.asarray(_parked(points, m)), knn=knn, orient=orient,
+                                          return_neighbours=True, neighbours=neighbours)
+    if not m.all():
+        normals = _plus_z_where_padded(normals, jnp.asarray(m))
     return (normals, jnp.asarray(nb, jnp.int32)) if return_neighbours else normals
 
 
@@ -472,6 +510,32 @@ def target_cache_scope(cache: TargetCache | None = None):
         _ACTIVE_CACHE.reset(token)
 
 
+def hop_work(target, target_mask, points, mask, knn: int):
+    """``(hop, ids)``: the target's k-NN lists ``ids`` (``("knn", knn)``, shared with the normal
+    estimation; terms pass the quality's ``knn`` or more, so one search serves every term: a
+    shorter neighbourhood is a prefix of these lists) and the warm-search :class:`~splatreg._warm_nn.HopGraph` built from them, through
+    the active cache; ``(None, None)`` when ``points`` are traced (built inside ``jit``: no host
+    k-NN search)."""
+    from splatreg._warm_nn import hop_graph
+
+    if _is_traced(points) or _is_traced(mask):
+        return None, None
+    ids, dist = target_work(target, target_mask, ("knn", knn), lambda: anchor_knn(points, mask, knn))
+    hop = target_work(target, target_mask, ("hop", knn), lambda: hop_graph(points, mask, ids, dist))
+    return hop, ids
+
+
+def warm_match(search, T, source_points, hop, prev, hops: int = 1):
+    """Nearest target anchor of each ``T``-moved source row: exact ``search`` when ``prev`` is
+    ``None``, else :func:`splatreg._warm_nn.warm_nearest` from ``prev`` over ``hop``."""
+    from splatreg._warm_nn import first_nearest, warm_nearest
+
+    q = jax.lax.stop_gradient(lie.act(T, source_points))
+    if prev is None:
+        return first_nearest(search, q)
+    return warm_nearest(search, hop, q, prev, hops=hops)
+
+
 def target_work(target, mask, key, fn):
     """``fn()`` through the active :class:`TargetCache` (plain ``fn()`` when none is active).
 
@@ -496,6 +560,22 @@ class PreparedResidual(Residual):
     :meth:`rows` / :meth:`linearize` (jit-compiled, cached per configuration and shapes), so both
     layers compute the same thing. Rows the solver would ignore (padding, rejected
     correspondences) are returned as zeros."""
+
+    def match_key(self, state):
+        """Identity of this term's nearest-neighbour search at a pose, or ``None`` (no search to
+        share or warm-start). :func:`splatreg.solvers.base.evaluate` runs one :meth:`match` per
+        distinct key and hands the result to every term with that key."""
+        return None
+
+    def match(self, T, state, prev, hops: int = 1):
+        """``(idx (n,), dist (n,))``: the nearest target anchor of each transformed source row,
+        warm-started from ``prev`` (the previous answers, or ``None``: exact search; ``hops``
+        static, see :func:`splatreg._warm_nn.warm_nearest`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no correspondence search")
+
+    def linearize_matched(self, T, state, transform: str, match):
+        """:meth:`linearize` with the correspondences ``match`` already found."""
+        return self.linearize(T, state, transform)
 
     def _state(self, target, source, transform):
         from splatreg.quality import QualityConfig

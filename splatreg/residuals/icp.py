@@ -31,8 +31,9 @@ import jax.numpy as jnp
 
 from splatreg.core import lie
 from splatreg.residuals.base import (
-    PreparedResidual, Rows, anchor_normals, dof_of, map_rows, mask_of, plane_jacobian,
+    PreparedResidual, Rows, anchor_normals, dof_of, hop_work, map_rows, mask_of, plane_jacobian,
     opt_float, opt_int, point_jacobian, points_of, sample_rows, source_work, target_work,
+    warm_match,
 )
 from splatreg.spatial_index import build_index, nearest
 
@@ -52,6 +53,7 @@ class ICPState(eqx.Module):
     max_distance: Any
     trim: Any
     overlap_distance: Any
+    hop: Any  # splatreg._warm_nn.HopGraph (warm-started search) or None
     chunk: int = eqx.field(static=True)
 
 
@@ -101,12 +103,14 @@ class ICP(PreparedResidual):
         # same solve, and across a Tracker's frames)
         index = target_work(target, target_mask, ("index",),
                             lambda: build_index(tp, mask=None if target_mask is None else tmask))
+        knn = self.knn or quality.knn
+        hop, nb = hop_work(target, target_mask, tp, tmask, max(knn, quality.knn))
         normals = None
         if self.point_to_plane:
             # the sign of a normal cancels in r^2 and J^T r: skip the orientation pass
-            knn = self.knn or quality.knn
             normals = target_work(target, target_mask, ("normals", knn, "centroid"),
-                                  lambda: anchor_normals(tp, tmask, knn, orient="centroid"))
+                                  lambda: anchor_normals(tp, tmask, knn, orient="centroid",
+                                                         neighbours=nb))
         src = points_of(source, "source")
         n = self.n_points if self.n_points is not None else quality.n_points
         sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(
@@ -116,17 +120,20 @@ class ICP(PreparedResidual):
             jnp.asarray(self.max_correspondence_distance, dt)
         overlap = tau if tau is not None else _OVERLAP_SPACINGS * _spacing(index, tp, dt)
         trim = None if self.trim is None else jnp.asarray(self.trim, dt)
-        return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, chunk=quality.jac_row_chunk)
+        return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, hop,
+                        chunk=quality.jac_row_chunk)
 
     def _search(self, index, q):
         """Nearest target anchor of each query: ``(idx (Q,), dist (Q,))``."""
         return nearest(index, q)
 
-    def _correspond(self, T, p, state: ICPState, dof: int):
-        """Rows, Jacobian (``dof`` columns, or None when 0) and match distance of sources ``p``."""
+    def _correspond(self, T, p, state: ICPState, dof: int, found=None):
+        """Rows, Jacobian (``dof`` columns, or None when 0) and match distance of sources ``p``
+        (``found``: their ``(idx, dist)`` correspondences, else searched here)."""
         sR = T[:3, :3]
         q = lie.act(T, p)
-        idx, dist = self._search(state.index, jax.lax.stop_gradient(q))
+        idx, dist = self._search(state.index, jax.lax.stop_gradient(q)) if found is None \
+            else found
         y = state.target_points[idx]
         if self.point_to_plane:
             nrm = state.target_normals[idx]
@@ -137,9 +144,13 @@ class ICP(PreparedResidual):
             J = point_jacobian(sR, p, dof) if dof else None
         return r, J, dist
 
-    def _eval(self, T, state: ICPState, dof: int):
-        r, J, dist = map_rows(lambda p: self._correspond(T, p, state, dof),
-                              (state.source_points,), state.chunk)
+    def _eval(self, T, state: ICPState, dof: int, match=None):
+        if match is None:
+            r, J, dist = map_rows(lambda p: self._correspond(T, p, state, dof),
+                                  (state.source_points,), state.chunk)
+        else:
+            r, J, dist = map_rows(lambda p, i, d: self._correspond(T, p, state, dof, (i, d)),
+                                  (state.source_points,) + tuple(match), state.chunk)
         return _select(r, dist, state), J
 
     def rows(self, T, state: ICPState) -> Rows:
@@ -147,6 +158,18 @@ class ICP(PreparedResidual):
 
     def linearize(self, T, state: ICPState, transform: str):
         return self._eval(T, state, dof_of(transform))
+
+    def match_key(self, state: ICPState):
+        if state.hop is None:
+            return None
+        return id(state.source_points), id(state.hop.ids)
+
+    def match(self, T, state: ICPState, prev, hops: int = 1):
+        return warm_match(lambda q: self._search(state.index, q), T, state.source_points,
+                          state.hop, prev, hops)
+
+    def linearize_matched(self, T, state: ICPState, transform: str, match):
+        return self._eval(T, state, dof_of(transform), match)
 
 
 def _select(r, dist, state: ICPState) -> Rows:

@@ -29,8 +29,8 @@ from splatreg.core.types import Gaussians
 from splatreg.geometry.gaussian_sdf import _finalize, _trunc_block, sdf_field, sdf_field_trunc
 from splatreg.geometry.gaussian_sdf import _prepare as _sdf_inputs
 from splatreg.residuals.base import (
-    PreparedResidual, Rows, anchor_normals, dof_of, map_rows, mask_of, opt_float, opt_int,
-    plane_jacobian, points_of, sample_rows, source_work, target_work,
+    PreparedResidual, Rows, anchor_normals, dof_of, hop_work, map_rows, mask_of, opt_float,
+    opt_int, plane_jacobian, points_of, sample_rows, source_work, target_work, warm_match,
 )
 from splatreg.spatial_index import build_index, nearest
 
@@ -53,6 +53,7 @@ class SDFState(eqx.Module):
     source_points: Any
     source_mask: Any
     graph: Any
+    hop: Any  # splatreg._warm_nn.HopGraph (warm-started search, graph mode) or None
     k: int = eqx.field(static=True)
     chunk: int = eqx.field(static=True)
     sdf_chunk: int = eqx.field(static=True)
@@ -139,10 +140,11 @@ class SDF(PreparedResidual):
         tmask = mask_of(target_mask, anchors.shape[0], "target_mask")
         knn = self.knn or quality.knn
         # target-side work through the active TargetCache (see residuals.base.TargetCache)
+        hop, nb = hop_work(target, target_mask, anchors, tmask, max(knn, quality.knn))
         normals, graph = target_work(
             target, target_mask, ("normals+neighbours", knn, "propagate"),
             lambda: anchor_normals(anchors, tmask, knn, orient="propagate",
-                                   return_neighbours=True))
+                                   return_neighbours=True, neighbours=nb))
         weights = None
         if self.use_opacity:
             if not isinstance(target, Gaussians):
@@ -165,20 +167,20 @@ class SDF(PreparedResidual):
                                 lambda: build_index(anchors, mask=tmask))
             trunc = jnp.asarray(self.trunc_sigmas, anchors.dtype)
         if self.neighbours != "graph":
-            graph = None
+            graph, hop = None, None
         src = points_of(source, "source")
         n = self.n_points if self.n_points is not None else quality.n_points
         sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(
             src, mask_of(source_mask, src.shape[0], "source_mask"), n))
         return SDFState(
             anchors, normals, weights, tmask, jnp.asarray(sigma, anchors.dtype), trunc, index,
-            sp, sm, graph, k=min(knn, int(anchors.shape[0])), chunk=quality.jac_row_chunk,
+            sp, sm, graph, hop, k=min(knn, int(anchors.shape[0])), chunk=quality.jac_row_chunk,
             sdf_chunk=quality.sdf_chunk_size,
         )
 
-    def _field(self, state: SDFState, q):
+    def _field(self, state: SDFState, q, nearest_ids=None):
         if state.graph is not None:
-            return _graph_field(state, q)
+            return _graph_field(state, q, nearest_ids)
         if state.trunc_sigmas is None:
             return sdf_field(state.anchors, state.normals, state.weights, q, state.sigma,
                              chunk_size=state.sdf_chunk, anchor_mask=state.anchor_mask)
@@ -186,19 +188,20 @@ class SDF(PreparedResidual):
                                k=state.k, trunc_sigmas=state.trunc_sigmas, index=state.index,
                                chunk_size=state.sdf_chunk, anchor_mask=state.anchor_mask)
 
-    def _eval(self, T, state: SDFState, dof):
+    def _eval(self, T, state: SDFState, dof, match=None):
         sR = T[:3, :3]
 
-        def block(p):
+        def block(p, ids=None):
             q = lie.act(T, p)
-            d, grad = self._field(state, jax.lax.stop_gradient(q))
+            d, grad = self._field(state, jax.lax.stop_gradient(q), ids)
             d, grad = jax.lax.stop_gradient(d), jax.lax.stop_gradient(grad)
             # value d, derivative grad d . dq (exact first order; keeps rows differentiable)
             r = d + jnp.sum(grad * (q - jax.lax.stop_gradient(q)), -1)
             J = plane_jacobian(sR, p, grad, dof) if dof else None
             return r[:, None], J
 
-        r, J = map_rows(block, (state.source_points,), state.chunk)
+        rows = (state.source_points,) if match is None else (state.source_points, match[0])
+        r, J = map_rows(block, rows, state.chunk)
         m = state.source_mask & jnp.isfinite(r[:, 0])
         cnt = jnp.maximum(jnp.sum(m), 1)
         rmse = jnp.sqrt(jnp.sum(jnp.where(m, r[:, 0] ** 2, 0)) / cnt)
@@ -210,12 +213,26 @@ class SDF(PreparedResidual):
     def linearize(self, T, state: SDFState, transform: str):
         return self._eval(T, state, dof_of(transform))
 
+    def match_key(self, state: SDFState):
+        if state.hop is None:
+            return None
+        return id(state.source_points), id(state.hop.ids)
 
-def _graph_field(state: SDFState, q):
-    """Truncated field over the prepared k-NN list of each query's nearest anchor."""
+    def match(self, T, state: SDFState, prev, hops: int = 1):
+        return warm_match(lambda q: nearest(state.index, q), T, state.source_points, state.hop,
+                          prev, hops)
+
+    def linearize_matched(self, T, state: SDFState, transform: str, match):
+        return self._eval(T, state, dof_of(transform), match)
+
+
+def _graph_field(state: SDFState, q, i=None):
+    """Truncated field over the prepared k-NN list of each query's nearest anchor (``i``, else
+    searched here)."""
     p, a, n, om, valid = _sdf_inputs(state.anchors, state.normals, state.weights, q,
                                      state.anchor_mask)
-    i, _ = nearest(state.index, q)
+    if i is None:
+        i, _ = nearest(state.index, q)
     inv_s2 = 1 / state.sigma**2
     r2 = (state.trunc_sigmas * state.sigma) ** 2
     d, _, grad = _finalize(*_trunc_block(p, state.graph[i], a, n, om, valid, inv_s2, r2), inv_s2)

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import Any, NamedTuple, Sequence
 
 import equinox as eqx
@@ -89,6 +90,7 @@ class Evaluation(NamedTuple):
     terms: Any  # (n_res,) per-residual cost
     n_valid: Any  # (n_res,) valid rows per residual
     stats: tuple  # per-residual dict of scalar diagnostics
+    warm: tuple = ()  # per shared correspondence search: its answers (next search's start)
 
 
 def tangent_scale(length_scale, dof: int, dtype):
@@ -120,8 +122,21 @@ def _rho(kernel, e2, s):
     return kernel.rho(jnp.sqrt(e2), s)
 
 
-def _one_term(res: Residual, state, T, transform: str, ref_scale):
-    rows, J = res.linearize(T, state, transform)
+def _match_groups(objective: Objective) -> list:
+    """Residual indices grouped by their correspondence search (``match_key``; trace-time)."""
+    groups = {}
+    for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
+        key = res.match_key(st) if hasattr(res, "match_key") else None
+        if key is not None:
+            groups.setdefault(key, []).append(k)
+    return list(groups.values())
+
+
+def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
+    if match is None:
+        rows, J = res.linearize(T, state, transform)
+    else:
+        rows, J = res.linearize_matched(T, state, transform, match)
     m = rows.mask
     r = jnp.where(m[:, None], rows.r, 0)
     J = jnp.where(m[:, None, None], J, 0)
@@ -144,16 +159,29 @@ def _one_term(res: Residual, state, T, transform: str, ref_scale):
     return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), rows.stats
 
 
-def evaluate(objective: Objective, T, ref_scales=None) -> Evaluation:
+def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1) -> Evaluation:
     """Assemble the weighted, robustified normal equations and cost at pose ``T``.
 
     ``ref_scales`` (``(n_res,)``) are the robust scales of the current iterate: ``cost_ref`` uses
     them so a trial step is compared with the current cost under the same loss.
+
+    Terms whose ``match_key`` agree (an ICP and an SDF term over one source sample and target)
+    share ONE nearest-neighbour search per pose; ``warm`` (an earlier evaluation's ``warm``)
+    starts each search from that pose's answers (:mod:`splatreg._warm_nn`: the answers stay
+    exact, only the cost changes; ``hops`` static, see :func:`splatreg._warm_nn.warm_nearest`).
+    ``None`` searches from scratch.
     """
+    matches = {}
+    new_warm = []
+    for s, group in enumerate(_match_groups(objective)):
+        res, st = objective.residuals[group[0]], objective.states[group[0]]
+        m = res.match(T, st, None if warm is None else warm[s], hops)
+        new_warm.append(m[0])
+        matches.update({k: m for k in group})
     parts = []
     for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
         ref = None if ref_scales is None else ref_scales[k]
-        parts.append(_one_term(res, st, T, objective.transform, ref))
+        parts.append(_one_term(res, st, T, objective.transform, ref, matches.get(k)))
     H = sum(p[0] for p in parts)
     g = sum(p[1] for p in parts)
     terms = jnp.stack([p[2] for p in parts])
@@ -162,6 +190,7 @@ def evaluate(objective: Objective, T, ref_scales=None) -> Evaluation:
         H=H, g=g, cost=jnp.sum(terms), cost_ref=jnp.sum(terms_ref),
         scales=jnp.stack([jnp.asarray(p[4], T.dtype) for p in parts]), terms=terms,
         n_valid=jnp.stack([p[5] for p in parts]), stats=tuple(p[6] for p in parts),
+        warm=tuple(new_warm),
     )
 
 
@@ -284,7 +313,29 @@ def _prepare(residuals, target, source, transform, quality, target_mask, source_
     residuals = tuple(eqx.tree_at(lambda x: x.weight, r, jnp.asarray(r.weight, dtype))
                       for r in residuals)
     L = _length_scale(source, target, source_mask, dtype)
-    return Objective(residuals, states, L, transform), q
+    return Objective(residuals, _spatially_ordered(residuals, states), L, transform), q
+
+
+def _spatially_ordered(residuals, states) -> tuple:
+    """The source rows of every term with a correspondence search (``match_key``) in spatial
+    order (:func:`~splatreg.residuals.base.spatial_order`; a row order change only reorders the
+    cost's sums). Neighbouring rows then have neighbouring correspondences: the coarse stage's
+    every-``k``-th row is an even subsample and its answers seed the full stage's search. Terms
+    sharing a sample keep sharing one (permuted once)."""
+    from splatreg.residuals.base import spatial_order
+
+    done, out = {}, []
+    for r, st in zip(residuals, states):
+        if getattr(r, "match_key", lambda _: None)(st) is not None:
+            key = (id(st.source_points), id(st.source_mask))
+            if key not in done:
+                perm = spatial_order(st.source_points, st.source_mask)
+                done[key] = (st, st.source_points[perm], st.source_mask[perm])
+            # (dataclasses.replace keeps every other field the same object: the terms still
+            # share one index, one graph)
+            st = dataclasses.replace(st, source_points=done[key][1], source_mask=done[key][2])
+        out.append(st)
+    return tuple(out)
 
 
 def prepared_dtype(objective: Objective):

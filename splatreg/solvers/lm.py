@@ -151,7 +151,7 @@ def _step(objective: Objective, solver: Solver, params: LMParams, scale, c: _Car
     finite_step = jnp.all(jnp.isfinite(delta))
     delta = jnp.where(finite_step, delta, 0)
     T_try = lie.retract(c.T, delta)
-    ev_try = evaluate(objective, T_try, ev.scales)
+    ev_try = evaluate(objective, T_try, ev.scales, ev.warm)
     accept = finite_step & jnp.isfinite(ev_try.cost) & (ev_try.cost_ref < ev.cost)
     step = jnp.linalg.norm(delta / scale)
     decrease = ev.cost - ev_try.cost_ref
@@ -183,7 +183,7 @@ def _covariance(H, scale):
 
 
 def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_iters: int = 50,
-             solver: Solver | None = None) -> LMResult:
+             solver: Solver | None = None, warm=None) -> LMResult:
     """Pure compiled LM over a prepared objective (see the module docstring).
 
     Args:
@@ -192,16 +192,24 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
         params: :class:`LMParams` (traced); ``None`` uses :func:`lm_params` defaults.
         max_iters: iteration cap (static: sizes the cost history).
         solver: step :class:`~splatreg.solvers.base.Solver` (default :class:`DenseSolver`).
+        warm: optional start of each shared correspondence search (an ``Evaluation.warm``-like
+            tuple of ``(n,)`` anchor ids; ``None``: the first search is exact from scratch).
 
     Returns:
         :class:`LMResult`.
     """
+    return _lm_loop(objective, T0, params, max_iters, solver, warm)[0]
+
+
+def _lm_loop(objective, T0, params, max_iters, solver, warm):
+    """:func:`lm_solve` returning ``(LMResult, final Evaluation.warm)``."""
     dtype = prepared_dtype(objective)
     params = lm_params(dtype) if params is None else params
     solver = DenseSolver() if solver is None else solver
     T0 = jnp.asarray(T0, dtype)
     scale = tangent_scale(objective.length_scale, objective.dof, dtype)
-    ev0 = evaluate(objective, T0)
+    # seeds are neighbouring rows' answers, not the rows' own: a few greedy hops each
+    ev0 = evaluate(objective, T0, None, warm, hops=_SEED_HOPS)
     reason0 = jnp.where(~jnp.isfinite(ev0.cost), NONFINITE,
                         jnp.where(_grad_small(ev0, scale, params), CONVERGED_GRADIENT, RUNNING))
     hist = jnp.full((max_iters + 1,), jnp.nan, dtype).at[0].set(ev0.cost)
@@ -214,6 +222,10 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
     reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
     cov, ok = _covariance(c.ev.H, scale)
     converged = (reason >= CONVERGED_STEP) & (reason <= CONVERGED_GRADIENT)
+    return _result(c, reason, cov, ok, converged), c.ev.warm
+
+
+def _result(c: _Carry, reason, cov, ok, converged) -> LMResult:
     return LMResult(
         T=c.T, cost=c.ev.cost, cost_history=c.hist, n_iters=c.it, n_accepted=c.n_acc,
         reason=reason, converged=converged, damping=c.lam, step_norm=c.step,
@@ -224,6 +236,7 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
 
 _lm_jit = eqx.filter_jit(lm_solve)
 
+_SEED_HOPS = 3  # greedy hops from a neighbouring row's answer (see _fine_seeds)
 _COARSE_XTOL = 1e-4  # a coarse stage stops at this scaled step (its optimum is a sample's)
 _COARSE_FTOL = 1e-6
 
@@ -232,14 +245,20 @@ def coarsen_objective(objective: Objective, stride: int) -> Objective:
     """Every ``stride``-th source row of each builtin residual state (those with
     ``source_points`` / ``source_mask``), its weight multiplied by (valid rows before) / (valid
     rows after), so each term keeps its share of the cost; other states are unchanged (pure)."""
-    residuals, states = [], []
+    residuals, states, cut = [], [], {}
+
+    def every(a):  # one slice per shared array: terms keep sharing their sample (and search)
+        if id(a) not in cut:
+            cut[id(a)] = (a, a[::stride])
+        return cut[id(a)][1]
+
     for r, st in zip(objective.residuals, objective.states):
         rows = getattr(st, "source_points", None)
         if stride > 1 and hasattr(st, "source_mask") and rows is not None \
                 and rows.shape[0] >= 2 * stride:
             full = jnp.sum(st.source_mask)
             st = eqx.tree_at(lambda s: (s.source_points, s.source_mask), st,
-                             (st.source_points[::stride], st.source_mask[::stride]))
+                             (every(st.source_points), every(st.source_mask)))
             ratio = full / jnp.maximum(jnp.sum(st.source_mask), 1)
             r = eqx.tree_at(lambda x: x.weight, r, r.weight * ratio.astype(r.weight.dtype))
         residuals.append(r)
@@ -263,10 +282,29 @@ def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = 
     params = lm_params(dtype) if params is None else params
     loose = params._replace(xtol=jnp.maximum(params.xtol, _COARSE_XTOL).astype(dtype),
                             ftol=jnp.maximum(params.ftol, _COARSE_FTOL).astype(dtype))
-    coarse = lm_solve(coarsen_objective(objective, stride), T0, loose, max_iters=max_iters,
-                      solver=solver)
+    coarse, warm = _lm_loop(coarsen_objective(objective, stride), T0, loose, max_iters, solver,
+                            None)
     T1 = jnp.where(jnp.all(jnp.isfinite(coarse.T)), coarse.T, jnp.asarray(T0, dtype))
-    return lm_solve(objective, T1, params, max_iters=max_iters, solver=solver), coarse
+    return lm_solve(objective, T1, params, max_iters=max_iters, solver=solver,
+                    warm=_fine_seeds(objective, warm, stride)), coarse
+
+
+def _fine_seeds(objective: Objective, warm, stride: int) -> tuple:
+    """Start anchors of the full stage's searches: for each full row, the coarse answer of the
+    nearer (in the source) of the two coarse rows around it (rows are in spatial order, so that
+    anchor is a few point spacings from the row's own answer)."""
+    from splatreg.solvers.base import _match_groups
+
+    out = []
+    for group, w in zip(_match_groups(objective), warm):
+        p = objective.states[group[0]].source_points
+        n, nc = p.shape[0], w.shape[0]
+        lo = jnp.minimum(jnp.arange(n) // stride, nc - 1)
+        hi = jnp.minimum(lo + 1, nc - 1)
+        d_lo = jnp.sum((p - p[jnp.minimum(lo * stride, n - 1)]) ** 2, -1)
+        d_hi = jnp.sum((p - p[jnp.minimum(hi * stride, n - 1)]) ** 2, -1)
+        out.append(jnp.where(d_hi < d_lo, w[hi], w[lo]))
+    return tuple(out)
 
 
 class _Skeleton(NamedTuple):

@@ -1,0 +1,157 @@
+"""Warm-started exact nearest neighbour for the correspondence search of an LM loop (private).
+
+Between two LM iterations each source sample moves by a fraction of the target's point spacing,
+so its new nearest target anchor is almost always among the ``K`` nearest anchors of its previous
+one. :func:`warm_nearest` tests exactly those ``K`` candidates (the target's k-NN lists, prepared
+once per solve) and **certifies** each answer; only the queries it cannot certify go through the
+exact :func:`splatreg.spatial_index.nearest` search.
+
+Certificate. Let ``y`` be the previous nearest anchor of query ``q``, ``L(y)`` its k-NN list
+(itself included) and ``R(y)`` the distance from ``y`` to the last anchor of the list, so every
+anchor closer than ``R(y)`` to ``y`` is in ``L(y)``. Let ``d`` be the distance from ``q`` to the
+best candidate of ``L(y)``. The true nearest anchor ``y*`` satisfies ``|q - y*| <= d``, hence
+``|y* - y| <= d + |q - y|``; when ``d + |q - y| < R(y)`` (checked with a relative margin far above
+the rounding of the three computed distances) ``y*`` lies in ``L(y)`` and the answer is exact.
+A list that contains a masked anchor (fewer valid anchors than ``K``) holds every valid anchor:
+its radius is infinite.
+
+Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's list, ``hops``
+times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
+ones, compacted into a buffer of ``Q / 16`` rows, test the whole list (``k`` anchors, 30 at full
+quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still uncertified (queries far
+from every anchor), compacted into ``max(16, Q / 512)`` rows, is compared with every anchor
+(brute force). When a buffer overflows (a first iteration, a large step) every query goes
+through the exact ``search``. So the answer always equals the exact search's (distances
+are computed with the same expression; among exactly tied anchors the returned one may differ),
+and the cost follows how far the queries moved.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest"]
+
+HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
+_CAP_B = 16  # tier-2 buffer: Q / 16 rows
+_CAP_C = 512  # brute-force buffer: max(16, Q / 512) rows
+_MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
+
+
+class HopGraph(eqx.Module):
+    """The target anchors with their k-NN lists, as :func:`warm_nearest` reads them:
+    ``near (M, K)`` the first ``HOP_K`` columns and ``ids (M, k)`` the whole lists (int32), their
+    certified radii ``r_near`` / ``r_ids (M,)``, ``points (M, 3)``, validity ``mask (M,)``."""
+
+    near: Any
+    r_near: Any
+    ids: Any
+    r_ids: Any
+    points: Any
+    mask: Any
+
+
+def _radius(ids, dist, mask, dtype):
+    full = jnp.any(~mask[ids], axis=1)  # a list holding a masked anchor holds every valid one
+    return jnp.where(full, jnp.inf, jnp.asarray(dist[:, -1], dtype))
+
+
+@jax.jit
+def hop_graph(points, mask, ids, dist) -> HopGraph:
+    """:class:`HopGraph` from exact k-NN lists ``ids`` / ``dist`` ``(M, k)`` (nearest first, self
+    included) over ``points`` with validity ``mask``."""
+    mask = jnp.asarray(mask, bool)
+    ids = jnp.asarray(ids, jnp.int32)
+    dist = jnp.asarray(dist)
+    kk = min(HOP_K, ids.shape[1])
+    dt = points.dtype
+    return HopGraph(ids[:, :kk], _radius(ids[:, :kk], dist[:, :kk], mask, dt), ids,
+                    _radius(ids, dist, mask, dt), points, mask)
+
+
+def _d2(points, rows, q):
+    """Squared distance of ``q (..., 3)`` to ``points[rows]``, summed as :mod:`splatreg._knn`."""
+    a = points[rows]
+    return ((a[..., 0] - q[..., 0]) ** 2 + (a[..., 1] - q[..., 1]) ** 2
+            + (a[..., 2] - q[..., 2]) ** 2)
+
+
+def _hop(g: HopGraph, lists, radius, q, start):
+    """Best anchor of ``lists[start]`` for each query and whether it is certified:
+    ``(idx, d2, ok)``."""
+    cand = lists[start]  # (Q, K)
+    d2 = jnp.where(g.mask[cand], _d2(g.points, cand, q[:, None, :]), jnp.inf)
+    j = jnp.argmin(d2, axis=1)
+    best = jnp.take_along_axis(cand, j[:, None], 1)[:, 0]
+    db2 = jnp.take_along_axis(d2, j[:, None], 1)[:, 0]
+    dc = jnp.sqrt(_d2(g.points, start, q))
+    eps = _MARGIN * jnp.finfo(q.dtype).eps
+    return best, db2, (jnp.sqrt(db2) + dc) * (1 + eps) < radius[start]
+
+
+def _brute(g: HopGraph, q):
+    """Nearest valid anchor of a few queries by comparing every anchor (same distance
+    expression; ties: the lowest row)."""
+    p = g.points
+    d2 = ((p[None, :, 0] - q[:, 0:1]) ** 2 + (p[None, :, 1] - q[:, 1:2]) ** 2
+          + (p[None, :, 2] - q[:, 2:3]) ** 2)
+    d2 = jnp.where(g.mask[None, :], d2, jnp.inf)
+    j = jnp.argmin(d2, axis=1).astype(jnp.int32)
+    return j, jnp.sqrt(jnp.take_along_axis(d2, j[:, None], 1)[:, 0])
+
+
+def _scatter(base, rows, vals, live):
+    return base.at[jnp.where(live, rows, base.shape[0])].set(vals.astype(base.dtype), mode="drop")
+
+
+def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1):
+    """Exact nearest anchor of each query ``q (Q, 3)``: ``(idx int32 (Q,), dist (Q,))``.
+
+    ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
+    (:func:`hop_graph`), ``prev (Q,)`` start anchors (the previous answers; ``-1`` = none),
+    ``hops`` tier-1 hops (static). Pure, fixed-shape, jit-able (see the module docstring).
+    """
+    nq = q.shape[0]
+    best = jnp.maximum(prev, 0).astype(jnp.int32)
+    for _ in range(hops):
+        best, d2, ok = _hop(g, g.near, g.r_near, q, best)
+    ok = ok & (prev >= 0)
+    cap_b, cap_c = max(1, nq // _CAP_B), min(nq, max(16, nq // _CAP_C))
+
+    def everything(_):
+        i, d = search(q)
+        return i.astype(jnp.int32), d.astype(d2.dtype)
+
+    def tier2(_):
+        rows = jnp.nonzero(~ok, size=cap_b, fill_value=0)[0]
+        live = jnp.arange(cap_b) < jnp.sum(~ok)
+        qb, b2 = q[rows], best[rows]
+        for _ in range(max(1, hops - 1)):
+            b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2)
+        idx, dist = _scatter(best, rows, b2, live), _scatter(d2, rows, e2, live)
+        bad = live & ~ok2
+
+        def exact_few(_):
+            sub = jnp.nonzero(bad, size=cap_c, fill_value=0)[0]
+            r3, live3 = rows[sub], jnp.arange(cap_c) < jnp.sum(bad)
+            i3, d3 = _brute(g, q[r3])
+            return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(dist), r3, d3, live3)
+
+        n_bad = jnp.sum(bad)
+        return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_c, 1, 2)),
+                          (lambda _: (idx, jnp.sqrt(dist)), exact_few, everything), None)
+
+    n_bad = jnp.sum(~ok)
+    return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2)),
+                      (lambda _: (best, jnp.sqrt(d2)), tier2, everything), None)
+
+
+def first_nearest(search, q):
+    """The exact search, in the dtype / layout :func:`warm_nearest` returns."""
+    i, d = search(q)
+    return i.astype(jnp.int32), d

@@ -1,0 +1,123 @@
+"""Warm-started nearest neighbour (splatreg._warm_nn): always the exact answer, every tier."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from splatreg import _warm_nn as wn
+from splatreg.core import lie
+from splatreg.residuals.base import anchor_knn
+from splatreg.spatial_index import build_index, nearest
+from splatreg.synthetic import make_pair
+
+
+def _brute(points, mask, q):
+    p = np.asarray(points, np.float64)
+    d = np.linalg.norm(np.asarray(q, np.float64)[:, None] - p[None], axis=-1)
+    d[:, ~np.asarray(mask)] = np.inf
+    return d.min(1)
+
+
+def _setup(n=3000, dtype=jnp.float32, mask_every=None, seed=0):
+    target, source, T = make_pair("asymmetric", n, rotation_deg=10.0, noise=0.002, seed=seed)
+    tp = jnp.asarray(target.means, dtype)
+    mask = np.ones(n, bool)
+    if mask_every:
+        mask[::mask_every] = False
+    mask = jnp.asarray(mask)
+    index = build_index(tp, mask=mask)
+    ids, dist = anchor_knn(tp, mask, 30)
+    g = wn.hop_graph(tp, mask, ids, dist)
+    sp = jnp.asarray(source.means, dtype)
+    return tp, mask, index, g, sp, jnp.asarray(T, dtype)
+
+
+def _search(index):
+    return lambda q: nearest(index, q)
+
+
+def _check(tp, mask, q, idx, dist):
+    want = _brute(tp, mask, q)
+    got_pts = np.asarray(tp, np.float64)[np.asarray(idx)]
+    np.testing.assert_allclose(np.asarray(dist, np.float64), want, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(got_pts - np.asarray(q, np.float64), axis=1), want,
+                               rtol=1e-5, atol=1e-7)
+    assert np.asarray(mask)[np.asarray(idx)].all()
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_small_step_is_exact_and_identical_to_the_index(dtype):
+    tp, mask, index, g, sp, T = _setup(dtype=dtype)
+    q0 = lie.act(T, sp)
+    prev, _ = nearest(index, q0)
+    T1 = lie.retract(T, jnp.asarray([2e-3, 0, -1e-3, 1e-3, 2e-3, 0], dtype))
+    q1 = lie.act(T1, sp)
+    idx, dist = jax.jit(lambda q, p: wn.warm_nearest(_search(index), g, q, p))(q1, prev)
+    ref_i, ref_d = nearest(index, q1)
+    np.testing.assert_array_equal(np.asarray(dist), np.asarray(ref_d))  # same expression
+    _check(tp, mask, q1, idx, dist)
+    # almost every row is served by the hop tier (the point of the module)
+    _, _, ok = wn._hop(g, g.near, g.r_near, q1, prev)
+    assert float(jnp.mean(ok)) > 0.9
+
+
+@pytest.mark.parametrize("start", ["random", "none", "far"])
+def test_any_start_gives_the_exact_answer(start):
+    tp, mask, index, g, sp, T = _setup(mask_every=7)
+    q = lie.act(T, sp)
+    n = q.shape[0]
+    rng = np.random.default_rng(1)
+    if start == "random":  # bad starts: tier 1 fails for most rows -> the exact search
+        prev = jnp.asarray(rng.integers(0, tp.shape[0], n), jnp.int32)
+    elif start == "none":
+        prev = jnp.full((n,), -1, jnp.int32)
+    else:  # good starts but queries pushed far off the surface: the brute-force tier
+        prev, _ = nearest(index, q)
+        q = q.at[:5].add(0.3)
+    idx, dist = wn.warm_nearest(_search(index), g, q, prev, hops=2)
+    _check(tp, mask, q, idx, dist)
+
+
+def test_each_tier_runs_and_is_exact():
+    """Tier 2 (the whole k-NN list) and tier 3 (brute force) on rows forced into them."""
+    tp, mask, index, g, sp, T = _setup()
+    q = lie.act(T, sp)
+    prev, _ = nearest(index, q)
+    n = q.shape[0]
+    # 100 rows start a few anchors away: tier 1 fails for some of them, tier 2 takes those
+    shifted = prev.at[:100].set(g.ids[prev[:100], 8])
+    _, _, ok1 = wn._hop(g, g.near, g.r_near, q, shifted)
+    assert 0 < int(jnp.sum(~ok1)) <= n // wn._CAP_B
+    idx, dist = wn.warm_nearest(_search(index), g, q, shifted)
+    _check(tp, mask, q, idx, dist)
+    # a few rows far from every anchor: uncertifiable by the lists, answered by brute force
+    far = q.at[:3].set(q[:3] * 4.0)
+    idx, dist = wn.warm_nearest(_search(index), g, far, prev)
+    _check(tp, mask, far, idx, dist)
+
+
+def test_hop_graph_radius_is_infinite_when_a_list_holds_every_valid_anchor():
+    pts = jnp.asarray(np.random.default_rng(0).normal(size=(40, 3)), jnp.float32)
+    mask = jnp.asarray(np.arange(40) < 10)  # 10 valid anchors < 16 list entries
+    ids, dist = anchor_knn(pts, mask, 30)
+    g = wn.hop_graph(pts, mask, ids, dist)
+    assert bool(jnp.all(jnp.isinf(g.r_near[:10]))) and bool(jnp.all(jnp.isinf(g.r_ids[:10])))
+    index = build_index(pts, mask=mask)
+    q = jnp.asarray(np.random.default_rng(1).normal(size=(25, 3)), jnp.float32)
+    idx, dist = wn.warm_nearest(_search(index), g, q, jnp.zeros((25,), jnp.int32))
+    _check(pts, mask, q, idx, dist)
+
+
+def test_register_warm_search_matches_the_exact_search(monkeypatch):
+    """The warm search changes the cost of a solve, not its answer."""
+    from splatreg import register
+    from splatreg.residuals import ICP, SDF
+
+    target, source, _ = make_pair("asymmetric", 3000, rotation_deg=10.0, noise=0.001, seed=3)
+    warm = register(target, source, residuals=[ICP(point_to_plane=True)])
+    monkeypatch.setattr(ICP, "match_key", lambda self, st: None)
+    monkeypatch.setattr(SDF, "match_key", lambda self, st: None)
+    exact = register(target, source, residuals=[ICP(point_to_plane=True)])
+    # rows are summed in another order (spatially sorted only on the warm path)
+    np.testing.assert_allclose(np.asarray(warm.T), np.asarray(exact.T), atol=2e-5)
