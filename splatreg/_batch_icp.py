@@ -51,12 +51,11 @@ class TiledICP(ICP):
     def _search(self, index, q):
         return tn.tiled_nearest(index, q)
 
-    def match_key(self, state: ICPState):
-        return None  # every iteration searches the kd-tiles afresh
+    reorders_rows = False  # the rows are in kd-tile order already (also spatially coherent)
 
-    def _eval(self, T, state: ICPState, dof: int):
+    def _eval(self, T, state: ICPState, dof: int, match=None):
         # all rows at once: the tiled search wants every query, in kd order
-        r, J, dist = self._correspond(T, state.source_points, state, dof)
+        r, J, dist = self._correspond(T, state.source_points, state, dof, match)
         return _select(r, dist, state), J
 
 

@@ -510,18 +510,27 @@ def target_cache_scope(cache: TargetCache | None = None):
         _ACTIVE_CACHE.reset(token)
 
 
-def hop_work(target, target_mask, points, mask, knn: int):
+def hop_work(target, target_mask, points, mask, knn: int, index=None):
     """``(hop, ids)``: the target's k-NN lists ``ids`` (``("knn", knn)``, shared with the normal
     estimation; terms pass the quality's ``knn`` or more, so one search serves every term: a
-    shorter neighbourhood is a prefix of these lists) and the warm-search :class:`~splatreg._warm_nn.HopGraph` built from them, through
-    the active cache; ``(None, None)`` when ``points`` are traced (built inside ``jit``: no host
-    k-NN search)."""
-    from splatreg._warm_nn import hop_graph
+    shorter neighbourhood is a prefix of these lists) and the warm-search
+    :class:`~splatreg._warm_nn.HopGraph` built from them, through the active cache. When
+    ``points`` are traced (prepared inside ``jit``, as :func:`splatreg.register_batch` does)
+    there is no host search: the hop lists come from the exact ``index`` query (``HOP_K``
+    neighbours; ``ids`` is ``None``), or ``(None, None)`` without an index."""
+    from splatreg._warm_nn import HOP_K, hop_graph
 
     if _is_traced(points) or _is_traced(mask):
-        return None, None
-    ids, dist = target_work(target, target_mask, ("knn", knn), lambda: anchor_knn(points, mask, knn))
-    hop = target_work(target, target_mask, ("hop", knn), lambda: hop_graph(points, mask, ids, dist))
+        if index is None:
+            return None, None
+        from splatreg.spatial_index import knn_query
+
+        ids, dist = knn_query(index, points, min(HOP_K, int(points.shape[0])))
+        return hop_graph(points, mask, ids, dist), None
+    ids, dist = target_work(target, target_mask, ("knn", knn),
+                            lambda: anchor_knn(points, mask, knn))
+    hop = target_work(target, target_mask, ("hop", knn),
+                      lambda: hop_graph(points, mask, ids, dist))
     return hop, ids
 
 
@@ -560,6 +569,8 @@ class PreparedResidual(Residual):
     :meth:`rows` / :meth:`linearize` (jit-compiled, cached per configuration and shapes), so both
     layers compute the same thing. Rows the solver would ignore (padding, rejected
     correspondences) are returned as zeros."""
+
+    reorders_rows = True  # the solver may permute its source rows (see match_key)
 
     def match_key(self, state):
         """Identity of this term's nearest-neighbour search at a pose, or ``None`` (no search to

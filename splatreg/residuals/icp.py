@@ -1,8 +1,10 @@
 """ICP residual: point-to-point (3 rows per sample) or point-to-plane (1 row per sample).
 
 For each source sample ``p_i`` at pose ``T``: ``q_i = T p_i``, its nearest target point ``y_i``
-(re-found every iteration through the target's :class:`splatreg.spatial_index.SpatialIndex`,
-one exact ``k = 1`` query) and
+(re-found every iteration, exactly: inside the LM from the previous iteration's answers over the
+target's k-NN lists with a distance certificate, :mod:`splatreg._warm_nn`, falling back to the
+target's :class:`splatreg.spatial_index.SpatialIndex`; a plain exact ``k = 1`` index query
+otherwise) and
 
 * point-to-point: ``r_i = q_i - y_i``, ``dr/d delta = sR [I, -[p_i]x, p_i]``;
 * point-to-plane: ``r_i = n_i . (q_i - y_i)`` with ``n_i`` the target normal at ``y_i``
@@ -104,7 +106,7 @@ class ICP(PreparedResidual):
         index = target_work(target, target_mask, ("index",),
                             lambda: build_index(tp, mask=None if target_mask is None else tmask))
         knn = self.knn or quality.knn
-        hop, nb = hop_work(target, target_mask, tp, tmask, max(knn, quality.knn))
+        hop, nb = hop_work(target, target_mask, tp, tmask, max(knn, quality.knn), index)
         normals = None
         if self.point_to_plane:
             # the sign of a normal cancels in r^2 and J^T r: skip the orientation pass

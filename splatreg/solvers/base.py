@@ -326,7 +326,7 @@ def _spatially_ordered(residuals, states) -> tuple:
 
     done, out = {}, []
     for r, st in zip(residuals, states):
-        if getattr(r, "match_key", lambda _: None)(st) is not None:
+        if getattr(r, "reorders_rows", False) and r.match_key(st) is not None:
             key = (id(st.source_points), id(st.source_mask))
             if key not in done:
                 perm = spatial_order(st.source_points, st.source_mask)
