@@ -2,8 +2,9 @@
 :mod:`splatreg.align_features`, whose module docstring describes the pipeline).
 
 Host-side shell code: validated clouds, the normalised frames, auto-sized voxel keypoints padded
-to a few bucket sizes (one compiled program per bucket), their normals, FPFH descriptors and
-spatial indices.
+to a few bucket sizes (one compiled program per bucket), their normals and FPFH descriptors
+(the neighbour search of the refine stages is fitted later, by
+:mod:`splatreg._feature_stages`).
 """
 
 from __future__ import annotations
@@ -104,15 +105,18 @@ def voxel_downsample(points, voxel: float) -> np.ndarray:
     return out / cnt[:, None]
 
 
-def _auto_voxel(points: np.ndarray, n_keypoints: int) -> float:
-    """Voxel giving about ``n_keypoints`` keypoints (surfaces: count ~ 1 / voxel^2)."""
+def _auto_voxel(points: np.ndarray, n_keypoints: int):
+    """Voxel giving about ``n_keypoints`` keypoints (surfaces: count ~ 1 / voxel^2), and the
+    keypoints ``voxel_downsample(points, voxel)`` when the search already made them (else
+    ``None``)."""
     v = 0.05 * float(np.sqrt(np.mean(np.sum((points - points.mean(0)) ** 2, -1))))
     for _ in range(8):
-        m = voxel_downsample(points, v).shape[0]
+        kp = voxel_downsample(points, v)
+        m = kp.shape[0]
         if abs(m / n_keypoints - 1.0) < 0.03:
-            break
+            return v, kp
         v *= math.sqrt(m / n_keypoints)
-    return v
+    return v, None
 
 
 def _default_keypoints(n_points: int) -> int:
@@ -161,10 +165,11 @@ def _radius_table(points, valid, radius):
     b = points.shape[0]
     rows = jnp.arange(b)
     r2 = radius * radius
+    cols = tuple(points.T)  # (B,) per coordinate: dense (rows, B) differences, no axis of 3
 
     def block(xs):
         p, i, ok = xs
-        d2 = jnp.sum((p[:, None, :] - points[None, :, :]) ** 2, -1)
+        d2 = sum((p[:, k, None] - cols[k][None, :]) ** 2 for k in range(3))
         keep = ok[:, None] & valid[None, :] & (d2 <= r2) & (i[:, None] != rows[None, :])
         neg, idx = jax.lax.top_k(jnp.where(keep, -d2, -jnp.inf), _FPFH_MAX_NN)
         mask = neg > -jnp.inf
@@ -180,13 +185,14 @@ def _radius_table(points, valid, radius):
 
 
 class _Keys(NamedTuple):
-    cloud: Cloud  # padded keypoints, normals, mask, index
+    cloud: Cloud  # padded keypoints, normals, mask; index None until the stages fit one
     feats: jax.Array  # (B, 33)
     m: int  # real keypoints
 
 
-def _voxel_keypoints(points_n: np.ndarray, voxel: float) -> np.ndarray:
-    kp = voxel_downsample(points_n, voxel)
+def _voxel_keypoints(points_n: np.ndarray, voxel: float, kp=None) -> np.ndarray:
+    """``voxel_downsample(points_n, voxel)`` (``kp`` if already made), checked for size."""
+    kp = voxel_downsample(points_n, voxel) if kp is None else kp
     if kp.shape[0] < _MIN_KEYPOINTS:
         raise FeaturesUnavailable(f"only {kp.shape[0]} keypoints at voxel {voxel:.3g} (need "
                                   f"{_MIN_KEYPOINTS}); the cloud is too small or too sparse")
@@ -196,8 +202,6 @@ def _voxel_keypoints(points_n: np.ndarray, voxel: float) -> np.ndarray:
 def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = True) -> _Keys:
     """Normals and (with ``describe``) FPFH of keypoints ``kp``, padded to ``b`` rows
     (``feats`` is ``None`` without ``describe``)."""
-    from splatreg.spatial_index import build_index
-
     m = kp.shape[0]
     pad = np.concatenate([kp, kp.mean(0) + _padding_offsets(b - m)]).astype(dtype)
     normals = jnp.asarray(estimate_anchor_normals(pad, knn=_NORMAL_KNN), dtype)
@@ -205,9 +209,9 @@ def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = Tru
     # then the padded rows move onto a real keypoint: masked everywhere (never a neighbour,
     # never a match) and cheap as queries
     pts = jnp.asarray(np.concatenate([kp, np.repeat(kp[:1], b - m, 0)]).astype(dtype))
-    # The FPFH radius search goes through the index, served from its grid with a cell of one
-    # radius (tested exact against brute force on padded, masked keypoint clouds).
-    cloud = Cloud(pts, normals, valid, build_index(pts, cell=_FPFH_RADIUS * voxel, mask=valid))
+    # no neighbour search yet: the stages fit one (NNTable, common to both clouds) before any
+    # query, and the FPFH table comes from the on-device brute force of `_radius_table`
+    cloud = Cloud(pts, normals, valid, None)
     return _Keys(cloud, _fpfh_padded(cloud, m, voxel) if describe else None, m)
 
 
@@ -231,13 +235,14 @@ def _prepare(target, source, transform, voxel, n_keypoints, describe: bool = Tru
     fr = _frames(pt, ps, transform)
     tn = ((pt - fr.ct) / fr.Lt).astype(dtype)
     sn = ((ps - fr.cs) / fr.Ls).astype(dtype)
+    kt = None
     if voxel is None:
-        v = _auto_voxel(tn, int(n_keypoints))
+        v, kt = _auto_voxel(tn, int(n_keypoints))
     elif not float(voxel) > 0:
         raise ValueError(f"voxel: expected > 0 (target units) or None, got {voxel!r}")
     else:
         v = float(voxel) / fr.Lt
-    kt, ks = _voxel_keypoints(tn, v), _voxel_keypoints(sn, v)
+    kt, ks = _voxel_keypoints(tn, v, kt), _voxel_keypoints(sn, v)
     # both clouds share one padded size, so every kernel compiles once per bucket
     b = _bucket(max(len(kt), len(ks)))
     if 1 in (b - len(kt), b - len(ks)):  # a single padding row cannot keep the centroid

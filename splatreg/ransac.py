@@ -1,7 +1,8 @@
 """Feature correspondences and RANSAC as vmapped hypothesis scoring (pure JAX kernels).
 
 * :func:`match_features` — mutual nearest neighbours in descriptor space with Lowe's ratio test,
-  computed in row blocks (``lax.map``) so memory stays ``O(chunk x M)``.
+  computed in row blocks (``lax.scan``) so memory stays ``O(chunk x M)``; each block of the
+  distance matrix serves both directions.
 * :func:`ransac_hypotheses` — the whole RANSAC in one compiled call, no Python loop per
   hypothesis:
 
@@ -34,7 +35,6 @@ import jax.numpy as jnp
 from jax import lax
 
 from splatreg.align import kabsch_umeyama  # a pure kernel (jit / vmap-able)
-from splatreg.geometry._search import map_chunks
 
 __all__ = [
     "match_features", "edge_consistent", "score_hypotheses", "ransac_hypotheses",
@@ -45,18 +45,43 @@ __all__ = [
 # --------------------------------------------------------------------------- correspondences
 
 
-def _nn2(a, b, b_mask, chunk: int):
-    """For every row of ``a``: the two nearest rows of ``b`` (indices, squared distances)."""
+def _min_first(d, axis: int, ids):
+    """Minimum of ``d`` along ``axis`` and the lowest of ``ids`` attaining it (plain min
+    reductions: cheaper on CPU than a variadic argmin or a top-k)."""
+    m = jnp.min(d, axis)
+    hit = d == jnp.expand_dims(m, axis)
+    return m, jnp.min(jnp.where(hit, ids, jnp.iinfo(jnp.int32).max), axis)
+
+
+def _nn_both_ways(a, b, a_mask, b_mask, chunk: int):
+    """One pass over ``(block, Mb)`` squared-distance blocks of ``a`` against ``b``: the two
+    nearest valid ``b`` rows of every ``a`` row (indices, squared distances) and the nearest
+    valid ``a`` row of every ``b`` row (ties: lowest index). Blocks are balanced
+    (``ceil(Ma / ceil(Ma / chunk))`` rows), so no block is bigger than ``chunk``."""
+    ma, mb = a.shape[0], b.shape[0]
+    n_blocks = -(-ma // max(1, int(chunk)))
+    rows = -(-ma // n_blocks)
+    pad = n_blocks * rows - ma
     b2 = jnp.sum(b * b, -1)
+    cols = jnp.arange(mb, dtype=jnp.int32)
+    xs = (jnp.pad(a, ((0, pad), (0, 0))), jnp.pad(a_mask, (0, pad)),
+          jnp.arange(n_blocks * rows, dtype=jnp.int32))
+    xs = tuple(x.reshape((n_blocks, rows) + x.shape[1:]) for x in xs)
 
-    def block(xs):
-        (x,) = xs
-        d2 = jnp.sum(x * x, -1)[:, None] + b2[None, :] - 2.0 * x @ b.T
-        d2 = jnp.where(b_mask[None, :], jnp.maximum(d2, 0.0), jnp.inf)
-        neg, idx = lax.top_k(-d2, 2)
-        return idx.astype(jnp.int32), -neg
+    def step(carry, blk):
+        x, ok, rid = blk
+        d2 = jnp.maximum(jnp.sum(x * x, -1)[:, None] + b2[None, :] - 2.0 * x @ b.T, 0.0)
+        d_row = jnp.where(b_mask[None, :], d2, jnp.inf)
+        d1, j = _min_first(d_row, 1, cols[None, :])
+        d_2nd = jnp.min(jnp.where(cols[None, :] == j[:, None], jnp.inf, d_row), 1)
+        bm, bi = _min_first(jnp.where(ok[:, None], d2, jnp.inf), 0, rid[:, None])
+        better = bm < carry[0]  # strict: an earlier block keeps a tie
+        carry = (jnp.where(better, bm, carry[0]), jnp.where(better, bi, carry[1]))
+        return carry, (j, d1, d_2nd)
 
-    return map_chunks(block, (a,), chunk)
+    init = (jnp.full((mb,), jnp.inf, a.dtype), jnp.zeros((mb,), jnp.int32))
+    (_, back), (j, d1, d2) = lax.scan(step, init, xs)
+    return j.reshape(-1)[:ma], d1.reshape(-1)[:ma], d2.reshape(-1)[:ma], back
 
 
 @partial(jax.jit, static_argnames=("chunk",))
@@ -70,20 +95,19 @@ def match_features(feat_src, feat_tgt, src_mask=None, tgt_mask=None, ratio=0.9, 
       src_mask, tgt_mask: optional ``(Ms,)`` / ``(Mt,)`` bool validity (padding ``False``);
         masked rows are never matched and never returned as a match.
       ratio: Lowe's ratio test on distances, ``d_1 / d_2 < ratio`` (traced; 1 disables it).
-      chunk: rows per block (static); memory is ``O(chunk x max(Ms, Mt))``.
+      chunk: source rows per block (static); memory is ``O(chunk x Mt)``. Each block of the
+        distance matrix serves both directions (source -> target and target -> source).
 
     Returns ``(tgt_idx, valid, lowe)``: ``(Ms,)`` int32 nearest target row of every source row,
     ``(Ms,)`` bool ``mutual & ratio-test & masks``, and the ``(Ms,)`` distance ratio
-    ``d_1 / d_2`` (0 where both are 0).
+    ``d_1 / d_2`` (0 where both are 0). Ties go to the lowest index.
     """
     ms, mt = feat_src.shape[0], feat_tgt.shape[0]
     sm = jnp.ones(ms, bool) if src_mask is None else jnp.asarray(src_mask, bool)
     tm = jnp.ones(mt, bool) if tgt_mask is None else jnp.asarray(tgt_mask, bool)
-    idx_st, d_st = _nn2(feat_src, feat_tgt, tm, chunk)
-    idx_ts, _ = _nn2(feat_tgt, feat_src, sm, chunk)
-    j = idx_st[:, 0]
-    mutual = idx_ts[j, 0] == jnp.arange(ms, dtype=jnp.int32)
-    d1, d2 = jnp.sqrt(d_st[:, 0]), jnp.sqrt(d_st[:, 1])
+    j, d1, d2, back = _nn_both_ways(feat_src, feat_tgt, sm, tm, chunk)
+    mutual = back[j] == jnp.arange(ms, dtype=jnp.int32)
+    d1, d2 = jnp.sqrt(d1), jnp.sqrt(d2)
     lowe = jnp.where(d2 > 0, d1 / jnp.where(d2 > 0, d2, 1.0), 0.0)
     valid = sm & tm[j] & mutual & (lowe < ratio)
     return j, valid, lowe

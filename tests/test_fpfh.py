@@ -108,6 +108,101 @@ def test_spfh_histograms_sum_to_100_per_block_and_ignore_masked_slots(cloud):
     assert np.all(lone == 0)
 
 
+def _fpfh_ref(p, n, idx, mask):
+    """Straightforward NumPy float64 SPFH / FPFH of the module docstring (the dense (M, K, 3)
+    formulation: scalar-style pair features, arccos source choice, bin increments)."""
+    p, n = np.asarray(p, np.float64), np.asarray(n, np.float64)
+    rows = np.arange(len(p))[:, None]
+    d = p[idx] - p[:, None]
+    d2 = np.sum(d * d, -1)
+    valid = mask & (idx != rows) & (d2 > 0)
+    dist = np.sqrt(d2)
+    safe = np.where(dist > 0, dist, 1.0)
+    n1, n2 = np.broadcast_to(n[:, None], d.shape), n[idx]
+    a1, a2 = np.sum(n1 * d, -1) / safe, np.sum(n2 * d, -1) / safe
+    swap = (np.arccos(np.minimum(np.abs(a1), 1)) > np.arccos(np.minimum(np.abs(a2), 1)))[..., None]
+    u, nt = np.where(swap, n2, n1), np.where(swap, n1, n2)
+    dn = np.where(swap, -d, d) / safe[..., None]
+    f3 = np.where(swap[..., 0], -a2, a1)
+    v = np.cross(dn, u)
+    vn = np.linalg.norm(v, axis=-1)
+    v = v / np.where(vn > 0, vn, 1.0)[..., None]
+    w = np.cross(u, v)
+    f = np.stack([np.arctan2(np.sum(w * nt, -1), np.sum(u * nt, -1)), np.sum(v * nt, -1), f3], -1)
+    f = np.where(((vn > 0) & (dist > 0))[..., None], f, 0.0)
+    lo, width = np.array([-np.pi, -1.0, -1.0]), np.array([2 * np.pi, 2.0, 2.0])
+    b = np.clip(np.floor(11 * (f - lo) / width).astype(int), 0, 10) + np.array([0, 11, 22])
+    count = valid.sum(1)
+    spfh = np.zeros((len(p), 33))
+    for j in range(3):
+        np.add.at(spfh, (np.broadcast_to(rows, b.shape[:2])[valid], b[..., j][valid]),
+                  (100.0 / np.maximum(count, 1))[:, None].repeat(idx.shape[1], 1)[valid])
+    wgt = np.where(valid, 1.0 / np.where(valid, d2, 1.0), 0.0)
+    acc = np.einsum("mk,mkj->mj", wgt, spfh[idx]).reshape(-1, 3, 11)
+    tot = acc.sum(-1, keepdims=True)
+    acc = acc * np.where(tot > 0, 100.0 / np.where(tot > 0, tot, 1.0), 0.0)
+    return spfh, spfh + acc.reshape(-1, 33)
+
+
+def test_spfh_and_fpfh_equal_the_dense_numpy_reference(cloud):
+    p, n, idx, mask = cloud
+    junk = np.where(mask, idx, np.random.default_rng(1).integers(0, len(p), idx.shape))
+    args = tuple(map(jnp.asarray, (p, n, junk, mask)))
+    spfh_ref, fpfh_ref = _fpfh_ref(p, n, junk, mask)
+    np.testing.assert_allclose(np.asarray(spfh_histograms(*args)), spfh_ref, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(fpfh_features(*args)), fpfh_ref, atol=1e-9)
+
+
+def _keypoint_cloud(seed=5):
+    """An f32 voxel-keypoint cloud with PCA normals, padded like the feature pipeline's (rows
+    past ``m`` masked), and its <= 100-neighbour radius table from the pipeline."""
+    from splatreg._feature_prep import _radius_table, voxel_downsample
+    from splatreg.geometry.normals import estimate_anchor_normals
+
+    kp = voxel_downsample(_cloud(20000, seed=seed), 0.13)
+    m, b = len(kp), 768
+    assert 500 < m < b
+    pts = np.concatenate([kp, np.repeat(kp[:1], b - m, 0)]).astype(np.float32)
+    nrm = np.asarray(estimate_anchor_normals(pts, knn=12), np.float32)
+    idx, mask = _radius_table(jnp.asarray(pts), jnp.arange(b) < m, jnp.float32(0.65))
+    return pts, nrm, np.asarray(idx), np.asarray(mask)
+
+
+def test_fpfh_float32_keypoint_table_equals_the_reference_up_to_bin_edges():
+    """The pipeline's setting (f32, padded rows, capped tables, near-parallel normals): every
+    row equals the float64 reference but for the rare pair that float32 moves across a bin
+    edge or a near tie of the source choice (each moves 2 x 100 / n of one point's mass)."""
+    pts, nrm, idx, mask = _keypoint_cloud()
+    assert mask.sum(1).max() == 100  # the cap is exercised
+    ours = np.asarray(fpfh_features(*map(jnp.asarray, (pts, nrm, idx, mask))), np.float64)
+    _, ref = _fpfh_ref(pts, nrm, idx, mask)
+    err = np.abs(ours - ref).max(1)
+    assert np.mean(err < 1e-3) > 0.97 and err.max() < 10.0
+    assert not ours[~mask.any(1)].any()
+
+
+def test_swap_rows_equals_the_arccos_rule_on_near_ties_and_in_its_fallback():
+    from splatreg.geometry.fpfh import _NEAR_SLOTS, _swap_acos, _swap_rows
+
+    rng = np.random.default_rng(2)
+    for dtype in (np.float32, np.float64):
+        eps = np.finfo(dtype).eps
+        a1 = rng.uniform(-1.2, 1.2, (64, 40)).astype(dtype)
+        a2 = rng.uniform(-1.2, 1.2, (64, 40)).astype(dtype)
+        tie = rng.random((64, 40)) < 0.05  # a few near-ties a row: the sparse path
+        a2 = np.where(tie, -a1 + rng.integers(-300, 300, a1.shape) * eps * np.abs(a1),
+                      a2).astype(dtype)
+        a2[:, 0] = a1[:, 0]  # exact ties (and the padding slots' 0 == 0)
+        a2[0, :3] = a1[0, :3] = 0.0
+        for case in ("sparse", "dense"):
+            if case == "dense":  # one row with more near-ties than slots: every entry exact
+                a2[5, :2 * _NEAR_SLOTS] = np.nextafter(a1[5, :2 * _NEAR_SLOTS], 9).astype(dtype)
+            got = np.asarray(jax.jit(_swap_rows)(jnp.asarray(a1), jnp.asarray(a2)))
+            want = np.asarray(jax.jit(_swap_acos)(jnp.asarray(a1), jnp.asarray(a2)))
+            np.testing.assert_array_equal(got, want)
+            assert got.any() and not got.all()
+
+
 @pytest.mark.parametrize("search", ["radius", "hybrid"])
 def test_fpfh_equals_open3d_in_float64(search, cloud):
     o3d = pytest.importorskip("open3d")

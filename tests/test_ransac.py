@@ -45,6 +45,31 @@ def test_match_features_equals_brute_force(chunk):
     assert np.all(np.asarray(v1) >= np.asarray(valid)) and np.asarray(v1).sum() > vr.sum()
 
 
+@pytest.mark.parametrize("chunk", [5, 16, 1024])
+def test_match_features_ties_go_to_the_lowest_index_across_blocks(chunk):
+    """Duplicated descriptors on both sides (in different row blocks): every nearest-neighbour
+    choice, both directions, takes the lowest index, as np.argmin does."""
+    rng = np.random.default_rng(3)
+    ft = rng.normal(size=(30, 33))
+    ft[20] = ft[3]  # target twins: a source matching them picks 3 (and its ratio is 1)
+    fs = np.concatenate([ft[:12] + 0.01 * rng.normal(size=(12, 33)), rng.normal(size=(9, 33))])
+    fs[17] = fs[2]  # source twins in different blocks: target 2 points back at source 2
+    sm, tm = np.ones(21, bool), np.ones(30, bool)
+    sm[4] = False
+    j, valid, lowe = (np.asarray(a) for a in match_features(
+        jnp.asarray(fs), jnp.asarray(ft), jnp.asarray(sm), jnp.asarray(tm), 1.0 + 1e-9,
+        chunk=chunk))
+    jr, vr = _brute_matches(fs, ft, 1.0 + 1e-9, sm, tm)
+    np.testing.assert_array_equal(j[sm], jr[sm])
+    np.testing.assert_array_equal(valid, vr)
+    assert valid[2] and not valid[17]  # the later twin loses the mutual check
+    fs3 = fs.copy()
+    fs3[0] = ft[3]
+    j3, v3, l3 = (np.asarray(a) for a in match_features(jnp.asarray(fs3), jnp.asarray(ft),
+                                                      chunk=chunk))
+    assert j3[0] == 3 and l3[0] in (0.0, 1.0)  # equally near twins: the lowest index wins
+
+
 def test_edge_consistency_prefilter():
     rng = np.random.default_rng(1)
     P = rng.normal(size=(3, 3))

@@ -40,6 +40,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.geometry._search import map_chunks
@@ -56,49 +57,129 @@ _BINS = 11
 # --------------------------------------------------------------------------- kernels
 
 
+def _dot(a, b):
+    """Dot product of two component triples ``(x, y, z)`` of equal-shaped arrays."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    """Cross product of two component triples (the order of :func:`jax.numpy.cross`)."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _swap_acos(a1, a2):
+    """Whether ``p2`` is the pair's source: ``acos |a1| > acos |a2|``. Compared through arccos,
+    so near-ties (``|a1| ~ |a2|``, e.g. pairs on a sphere) resolve as in Open3D (acos can map
+    two close cosines to one angle; then ``p1`` stays the source)."""
+    return jnp.arccos(jnp.minimum(jnp.abs(a1), 1.0)) > jnp.arccos(jnp.minimum(jnp.abs(a2), 1.0))
+
+
+_NEAR_SLOTS = 8  # arccos evaluations per table row in _swap_rows before its dense fallback
+
+
+def _swap_rows(a1, a2):
+    """:func:`_swap_acos` on ``(M, K)`` tables, the arccos evaluated only at near-ties.
+
+    arccos is strictly decreasing with slope <= -1, and computed to a few ulp, so cosines more
+    than ``256 eps`` apart compare like their arccos: there the answer is ``|a1| < |a2|``; equal
+    cosines have equal arccos (no swap). The rest (a few per table) are picked per row with a
+    small top-k and compared through arccos as in :func:`_swap_acos`, so the result is the
+    same; a row with more than ``_NEAR_SLOTS`` of them sends the whole table through arccos.
+    """
+    x1, x2 = jnp.minimum(jnp.abs(a1), 1.0), jnp.minimum(jnp.abs(a2), 1.0)
+    # equal cosines (padding slots, coincident normals) have equal arccos: no swap either way
+    near = (jnp.abs(x1 - x2) <= 256 * jnp.finfo(x1.dtype).eps) & (x1 != x2)
+    k = min(_NEAR_SLOTS, near.shape[-1])
+    if k == 0:
+        return _swap_acos(x1, x2)
+
+    def sparse():
+        _, col = lax.top_k(near.astype(x1.dtype), k)  # the near entries of each row first
+        rows = jnp.arange(near.shape[0])[:, None]
+        exact = jnp.zeros(near.shape, bool).at[rows, col].set(
+            _swap_acos(x1[rows, col], x2[rows, col]))
+        return jnp.where(near, exact, x1 < x2)
+
+    return lax.cond(jnp.all(jnp.sum(near, -1) <= k), sparse, lambda: _swap_acos(x1, x2))
+
+
+def _pair_xyz(p1, n1, p2, n2, swap_rule=_swap_acos):
+    """:func:`pair_features` on component triples: ``(f1, f2, f3)``, each of the broadcast
+    shape. Every quantity lives in its own dense array (no trailing axis of 3), so the whole
+    feature is one fused elementwise pass; ``swap_rule`` (:func:`_swap_acos` or, on tables,
+    :func:`_swap_rows`) picks the source."""
+    d = tuple(b - a for a, b in zip(p1, p2))
+    dist = jnp.sqrt(_dot(d, d))
+    safe = jnp.where(dist > 0, dist, 1.0)
+    a1 = _dot(n1, d) / safe
+    a2 = _dot(n2, d) / safe
+    swap = swap_rule(a1, a2)
+    u = tuple(jnp.where(swap, b, a) for a, b in zip(n1, n2))
+    nt = tuple(jnp.where(swap, a, b) for a, b in zip(n1, n2))
+    dn = tuple(jnp.where(swap, -(c / safe), c / safe) for c in d)
+    f3 = jnp.where(swap, -a2, a1)
+    v = _cross(dn, u)
+    vn = jnp.sqrt(_dot(v, v))
+    ok = (vn > 0) & (dist > 0)
+    v = tuple(c / jnp.where(vn > 0, vn, 1.0) for c in v)
+    w = _cross(u, v)
+    f1 = jnp.arctan2(_dot(w, nt), _dot(u, nt))
+    f2 = _dot(v, nt)
+    return tuple(jnp.where(ok, f, 0.0) for f in (f1, f2, f3))
+
+
+def _xyz(x):
+    return x[..., 0], x[..., 1], x[..., 2]
+
+
 def pair_features(p1, n1, p2, n2):
     """Darboux-frame pair feature ``(..., 3) = (f1, f2, f3)`` of ``(p1, n1)`` and ``(p2, n2)``.
 
     Pure and broadcasting over leading axes; see the module docstring for the definition and the
     source/target choice. Coincident points and degenerate frames give zeros.
     """
-    d = p2 - p1
-    dist = jnp.linalg.norm(d, axis=-1, keepdims=True)
-    safe = jnp.where(dist > 0, dist, 1.0)
-    dn = d / safe
-    a1 = jnp.sum(n1 * d, -1, keepdims=True) / safe
-    a2 = jnp.sum(n2 * d, -1, keepdims=True) / safe
-    # Compared through arccos, so near-ties (|a1| ~ |a2|, e.g. pairs on a sphere) resolve as in
-    # Open3D (acos can map two close cosines to one angle; then p1 stays the source).
-    swap = jnp.arccos(jnp.minimum(jnp.abs(a1), 1.0)) > jnp.arccos(jnp.minimum(jnp.abs(a2), 1.0))
-    u = jnp.where(swap, n2, n1)
-    nt = jnp.where(swap, n1, n2)
-    dn = jnp.where(swap, -dn, dn)
-    f3 = jnp.where(swap, -a2, a1)[..., 0]
-    v = jnp.cross(dn, u)
-    vn = jnp.linalg.norm(v, axis=-1, keepdims=True)
-    ok = (vn[..., 0] > 0) & (dist[..., 0] > 0)
-    v = v / jnp.where(vn > 0, vn, 1.0)
-    w = jnp.cross(u, v)
-    f1 = jnp.arctan2(jnp.sum(w * nt, -1), jnp.sum(u * nt, -1))
-    f2 = jnp.sum(v * nt, -1)
-    f = jnp.stack([f1, f2, f3], -1)
-    return jnp.where(ok[..., None], f, 0.0)
+    return jnp.stack(_pair_xyz(_xyz(p1), _xyz(n1), _xyz(p2), _xyz(n2)), -1)
 
 
-def _bins(f):
-    """``(..., 3)`` pair features -> ``(..., 3)`` int32 bin indices in ``[0, 10]``."""
-    lo = jnp.asarray([-math.pi, -1.0, -1.0], f.dtype)
-    width = jnp.asarray([2.0 * math.pi, 2.0, 2.0], f.dtype)
-    b = jnp.floor(_BINS * (f - lo) / width).astype(jnp.int32)
-    return jnp.clip(b, 0, _BINS - 1)
+_LO = (-math.pi, -1.0, -1.0)
+_WIDTH = (2.0 * math.pi, 2.0, 2.0)
 
 
-def _valid_neighbours(points, nbr_idx, nbr_mask):
-    """Neighbour mask with self-references and coincident neighbours removed."""
+def _bin(f, j: int):
+    """int32 bin indices in ``[0, 10]`` of pair feature ``j`` (``f``: that component)."""
+    lo, width = jnp.asarray(_LO[j], f.dtype), jnp.asarray(_WIDTH[j], f.dtype)
+    return jnp.clip(jnp.floor(_BINS * (f - lo) / width).astype(jnp.int32), 0, _BINS - 1)
+
+
+def _neighbourhood(points, normals, nbr_idx, nbr_mask):
+    """Gathered neighbour components and the neighbour mask with self-references and
+    coincident neighbours removed: ``(p1, n1, p2, n2, valid, d2)``, ``p1``/``n1`` ``(M, 1)``
+    and the rest ``(M, K)`` per component."""
+    pc, nc = tuple(points.T), tuple(normals.T)
+    p2 = tuple(c[nbr_idx] for c in pc)
+    n2 = tuple(c[nbr_idx] for c in nc)
+    p1, n1 = tuple(c[:, None] for c in pc), tuple(c[:, None] for c in nc)
+    d = tuple(b - a for a, b in zip(p1, p2))
+    d2 = _dot(d, d)
     rows = jnp.arange(points.shape[0], dtype=nbr_idx.dtype)[:, None]
-    d2 = jnp.sum((points[nbr_idx] - points[:, None, :]) ** 2, -1)
-    return nbr_mask & (nbr_idx != rows) & (d2 > 0), d2
+    return p1, n1, p2, n2, nbr_mask & (nbr_idx != rows) & (d2 > 0), d2
+
+
+def _spfh(points, normals, nbr_idx, nbr_mask):
+    """:func:`spfh_histograms` plus the ``(valid, d2)`` of :func:`_neighbourhood`."""
+    p1, n1, p2, n2, valid, d2 = _neighbourhood(points, normals, nbr_idx, nbr_mask)
+    f = _pair_xyz(p1, n1, p2, n2, swap_rule=_swap_rows)
+    count = jnp.sum(valid, -1)
+    incr = jnp.where(count > 0, 100.0 / jnp.maximum(count, 1), 0.0).astype(points.dtype)
+    # every valid neighbour adds the same increment, so each bin is increment x (integer
+    # count); the counts are one scatter-add of the flat bins row * 33 + 11 j + bin_j
+    m, k = nbr_idx.shape
+    base = jnp.arange(m, dtype=jnp.int32)[:, None] * FPFH_DIM
+    flat = jnp.stack([base + _BINS * j + _bin(fj, j) for j, fj in enumerate(f)])  # (3, M, K)
+    ones = jnp.broadcast_to(valid, (3, m, k)).astype(jnp.int32)
+    counts = jnp.zeros(m * FPFH_DIM, jnp.int32).at[flat.reshape(-1)].add(ones.reshape(-1))
+    hist = counts.reshape(m, FPFH_DIM).astype(points.dtype) * incr[:, None]
+    return hist, valid, d2
 
 
 @jax.jit
@@ -113,13 +194,7 @@ def spfh_histograms(points, normals, nbr_idx, nbr_mask):
 
     Returns ``(M, 33)`` in the points' dtype; a point without neighbours gets zeros.
     """
-    valid, _ = _valid_neighbours(points, nbr_idx, nbr_mask)
-    f = pair_features(points[:, None, :], normals[:, None, :], points[nbr_idx], normals[nbr_idx])
-    count = jnp.sum(valid, -1)
-    incr = jnp.where(count > 0, 100.0 / jnp.maximum(count, 1), 0.0).astype(points.dtype)
-    w = jnp.where(valid, incr[:, None], 0.0)  # (M, K)
-    onehot = jax.nn.one_hot(_bins(f), _BINS, dtype=points.dtype)  # (M, K, 3, 11)
-    return jnp.einsum("mk,mkab->mab", w, onehot).reshape(points.shape[0], FPFH_DIM)
+    return _spfh(points, normals, nbr_idx, nbr_mask)[0]
 
 
 @jax.jit
@@ -130,8 +205,7 @@ def fpfh_features(points, normals, nbr_idx, nbr_mask):
     neighbour SPFHs with every sub-histogram of that weighted sum rescaled to 100; rows without
     neighbours are zero. dtype follows ``points``.
     """
-    spfh = spfh_histograms(points, normals, nbr_idx, nbr_mask)
-    valid, d2 = _valid_neighbours(points, nbr_idx, nbr_mask)
+    spfh, valid, d2 = _spfh(points, normals, nbr_idx, nbr_mask)
     w = jnp.where(valid, 1.0 / jnp.where(valid, d2, 1.0), 0.0)
 
     def block(xs):
