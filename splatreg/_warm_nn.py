@@ -19,8 +19,8 @@ Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's lis
 times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
 ones, compacted into a buffer of ``Q / 16`` rows, test the whole list (``k`` anchors, 30 at full
 quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still uncertified (queries far
-from every anchor), compacted into ``max(16, Q / 512)`` rows, is compared with every anchor
-(brute force). When a buffer overflows (a first iteration, a large step) every query goes
+from every anchor), compacted into ``max(16, 2^19 / M)`` rows (``M`` anchors), is compared with
+every anchor (brute force). When a buffer overflows (a first iteration, a large step) every query goes
 through the exact ``search``. So the answer always equals the exact search's (distances
 are computed with the same expression; among exactly tied anchors the returned one may differ),
 and the cost follows how far the queries moved.
@@ -39,7 +39,7 @@ __all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest"]
 
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
-_CAP_C = 512  # brute-force buffer: max(16, Q / 512) rows
+_BRUTE = 1 << 19  # brute-force tier: up to this many query-anchor distances per call
 _MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
 
 
@@ -121,7 +121,8 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1):
     for _ in range(hops):
         best, d2, ok = _hop(g, g.near, g.r_near, q, best)
     ok = ok & (prev >= 0)
-    cap_b, cap_c = max(1, nq // _CAP_B), min(nq, max(16, nq // _CAP_C))
+    cap_b = max(1, nq // _CAP_B)
+    cap_c = min(cap_b, max(16, _BRUTE // g.points.shape[0]))
 
     def everything(_):
         i, d = search(q)
