@@ -16,6 +16,7 @@ import copy
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -145,13 +146,18 @@ def rescale_residual(r, norm: Normalizer):
         sig[:3] /= norm.L
         return _with_fields(r, T0=norm.to_normalized(r.T0), sigmas=sig)
     fields = _LENGTH_FIELDS.get(type(r).__name__, ()) + tuple(getattr(type(r), "length_fields", ()))
-    changes = {n: float(getattr(r, n)) / norm.L for n in fields
-               if n != "robust" and getattr(r, n, None) is not None}
+    changes = {n: _same_kind(getattr(r, n), float(np.asarray(getattr(r, n))) / norm.L)
+               for n in fields if n != "robust" and getattr(r, n, None) is not None}
     if type(r).__name__ in _LENGTH_ROWS or "robust" in fields:
         robust = _rescaled_robust(getattr(r, "robust", None), norm.L)
         if robust is not None:
             changes["robust"] = robust
     return _with_fields(r, **changes) if changes else r
+
+
+def _same_kind(old, value: float):
+    """``value`` as an array leaf when the field held one (traced), else a float (static)."""
+    return np.asarray(value, np.float64) if isinstance(old, (np.ndarray, jax.Array)) else value
 
 
 def _rescaled_robust(spec, L: float):

@@ -183,6 +183,28 @@ def test_similar_sizes_share_one_compiled_solve():
     assert compiles == [], f"{len(compiles)} recompilations for a similar size"
 
 
+def test_a_new_correspondence_cap_does_not_recompile():
+    """``ICP.max_correspondence_distance`` is an array leaf: a feature-init voxel per call (or a
+    user sweep over caps) reuses one compiled solve."""
+    compiles = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    t, s, _ = syn.make_pair("asymmetric", 3000, rotation_deg=10.0, seed=9)
+    first = register(t, s, residuals=[ICP(point_to_plane=True, max_correspondence_distance=0.05)])
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        tight = register(t, s, residuals=[ICP(point_to_plane=True,
+                                              max_correspondence_distance=0.004)])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == [], f"{len(compiles)} recompilations for a new cap"
+    # and the new value is honoured (a tighter cap rejects more pairs)
+    assert tight.info["residuals"][0]["n_valid"] < first.info["residuals"][0]["n_valid"]
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -30,6 +30,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from splatreg.core import lie
 from splatreg.residuals.base import (
@@ -67,7 +68,8 @@ class ICP(PreparedResidual):
         point_to_plane: point-to-plane (1 row, needs target normals) instead of point-to-point.
         weight, robust: as :class:`~splatreg.residuals.base.Residual`.
         max_correspondence_distance: absolute distance beyond which pairs are rejected (in the
-            points' units); ``None`` keeps every pair.
+            points' units); ``None`` keeps every pair. Held as an array leaf, so solves with
+            different distances share one compiled program.
         trim: keep only the closest ``trim`` fraction of pairs, in ``(0, 1]``; ``None`` = all.
         n_points: source samples (deterministic random subset); ``None`` takes the quality
             policy's ``n_points`` (``None`` there = every source point).
@@ -75,7 +77,7 @@ class ICP(PreparedResidual):
     """
 
     point_to_plane: bool = eqx.field(default=False, static=True)
-    max_correspondence_distance: Any = eqx.field(default=None, static=True)
+    max_correspondence_distance: Any = None  # a 0-d array (traced: new values, no recompile)
     trim: Any = eqx.field(default=None, static=True)
     n_points: Any = eqx.field(default=None, static=True)
     knn: Any = eqx.field(default=None, static=True)
@@ -85,8 +87,8 @@ class ICP(PreparedResidual):
         self.point_to_plane = bool(point_to_plane)
         self.weight = weight
         self.robust = robust
-        self.max_correspondence_distance = opt_float(
-            max_correspondence_distance, "ICP", "max_correspondence_distance")
+        mcd = opt_float(max_correspondence_distance, "ICP", "max_correspondence_distance")
+        self.max_correspondence_distance = None if mcd is None else np.asarray(mcd, np.float64)
         self.trim = opt_float(trim, "ICP", "trim", lambda v: 0 < v <= 1, "in (0, 1]")
         self.n_points = opt_int(n_points, "ICP", "n_points", 1)
         self.knn = opt_int(knn, "ICP", "knn", 3)
