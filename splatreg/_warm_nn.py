@@ -81,9 +81,9 @@ def _d2(points, rows, q):
             + (a[..., 2] - q[..., 2]) ** 2)
 
 
-def _hop(g: HopGraph, lists, radius, q, start):
+def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
     """Best anchor of ``lists[start]`` for each query and whether it is certified:
-    ``(idx, d2, ok)``."""
+    ``(idx, d2, ok)`` (with ``beyond``, also certified: "no anchor within ``beyond``")."""
     cand = lists[start]  # (Q, K)
     d2 = jnp.where(g.mask[cand], _d2(g.points, cand, q[:, None, :]), jnp.inf)
     j = jnp.argmin(d2, axis=1)
@@ -91,7 +91,10 @@ def _hop(g: HopGraph, lists, radius, q, start):
     db2 = jnp.take_along_axis(d2, j[:, None], 1)[:, 0]
     dc = jnp.sqrt(_d2(g.points, start, q))
     eps = _MARGIN * jnp.finfo(q.dtype).eps
-    return best, db2, (jnp.sqrt(db2) + dc) * (1 + eps) < radius[start]
+    ok = (jnp.sqrt(db2) + dc) * (1 + eps) < radius[start]
+    if beyond is not None:  # every anchor, listed or not, is farther than `beyond`
+        ok = ok | ((jnp.sqrt(db2) > beyond * (1 + eps)) & ((dc + beyond) * (1 + eps) < radius[start]))
+    return best, db2, ok
 
 
 def _brute(g: HopGraph, q):
@@ -109,17 +112,20 @@ def _scatter(base, rows, vals, live):
     return base.at[jnp.where(live, rows, base.shape[0])].set(vals.astype(base.dtype), mode="drop")
 
 
-def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1):
+def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
     """Exact nearest anchor of each query ``q (Q, 3)``: ``(idx int32 (Q,), dist (Q,))``.
 
     ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
     (:func:`hop_graph`), ``prev (Q,)`` start anchors (the previous answers; ``-1`` = none),
-    ``hops`` tier-1 hops (static). Pure, fixed-shape, jit-able (see the module docstring).
+    ``hops`` tier-1 hops (static). ``beyond`` (a distance, for callers that reject every pair
+    farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
+    anchor, also farther than it (certified: every anchor is), instead of its exact one.
+    Pure, fixed-shape, jit-able (see the module docstring).
     """
     nq = q.shape[0]
     best = jnp.maximum(prev, 0).astype(jnp.int32)
     for _ in range(hops):
-        best, d2, ok = _hop(g, g.near, g.r_near, q, best)
+        best, d2, ok = _hop(g, g.near, g.r_near, q, best, beyond)
     ok = ok & (prev >= 0)
     cap_b = max(1, nq // _CAP_B)
     cap_c = min(cap_b, max(16, _BRUTE // g.points.shape[0]))
@@ -133,7 +139,7 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1):
         live = jnp.arange(cap_b) < jnp.sum(~ok)
         qb, b2 = q[rows], best[rows]
         for _ in range(max(1, hops - 1)):
-            b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2)
+            b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2, beyond)
         idx, dist = _scatter(best, rows, b2, live), _scatter(d2, rows, e2, live)
         bad = live & ~ok2
 

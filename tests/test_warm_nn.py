@@ -121,3 +121,33 @@ def test_register_warm_search_matches_the_exact_search(monkeypatch):
     exact = register(target, source, residuals=[ICP(point_to_plane=True)])
     # rows are summed in another order (spatially sorted only on the warm path)
     np.testing.assert_allclose(np.asarray(warm.T), np.asarray(exact.T), atol=2e-5)
+
+
+def test_beyond_is_exact_within_the_cap_and_certified_beyond_it():
+    tp, mask, index, g, sp, T = _setup()
+    q = lie.act(T, sp)
+    prev, _ = nearest(index, q)
+    q = q.at[::3].add(jnp.asarray([0.0, 0.0, 0.05], q.dtype))  # a third pushed off the surface
+    cap = jnp.asarray(0.02, q.dtype)
+    idx, dist = wn.warm_nearest(_search(index), g, q, prev, beyond=cap)
+    want = _brute(tp, mask, q)
+    inside = want <= 0.02
+    assert 0 < inside.sum() < len(want)
+    np.testing.assert_allclose(np.asarray(dist)[inside], want[inside], rtol=1e-6, atol=1e-9)
+    assert (np.asarray(dist)[~inside] > 0.02).all()  # beyond the cap stays beyond it
+    got = np.linalg.norm(np.asarray(tp)[np.asarray(idx)] - np.asarray(q), axis=1)
+    np.testing.assert_allclose(got, np.asarray(dist), rtol=1e-5, atol=1e-7)
+
+
+def test_capped_register_matches_the_exact_search(monkeypatch):
+    from splatreg import register
+    from splatreg.residuals import ICP
+
+    target, source, _ = make_pair("asymmetric", 3000, rotation_deg=10.0, noise=0.001, crop=0.4,
+                                  seed=4)
+    res = [ICP(point_to_plane=True, max_correspondence_distance=0.03)]
+    warm = register(target, source, residuals=res)
+    monkeypatch.setattr(ICP, "match_key", lambda self, st: None)
+    exact = register(target, source, residuals=res)
+    np.testing.assert_allclose(np.asarray(warm.T), np.asarray(exact.T), atol=2e-5)
+    assert warm.info["rmse"] == pytest.approx(exact.info["rmse"], rel=1e-4)

@@ -534,7 +534,7 @@ def hop_work(target, target_mask, points, mask, knn: int, index=None):
     return hop, ids
 
 
-def warm_match(search, T, source_points, hop, prev, hops: int = 1):
+def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None):
     """Nearest target anchor of each ``T``-moved source row: exact ``search`` when ``prev`` is
     ``None``, else :func:`splatreg._warm_nn.warm_nearest` from ``prev`` over ``hop``."""
     from splatreg._warm_nn import first_nearest, warm_nearest
@@ -542,7 +542,7 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1):
     q = jax.lax.stop_gradient(lie.act(T, source_points))
     if prev is None:
         return first_nearest(search, q)
-    return warm_nearest(search, hop, q, prev, hops=hops)
+    return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond)
 
 
 def target_work(target, mask, key, fn):
@@ -578,11 +578,16 @@ class PreparedResidual(Residual):
         distinct key and hands the result to every term with that key."""
         return None
 
-    def match(self, T, state, prev, hops: int = 1):
+    def match(self, T, state, prev, hops: int = 1, beyond=None):
         """``(idx (n,), dist (n,))``: the nearest target anchor of each transformed source row,
-        warm-started from ``prev`` (the previous answers, or ``None``: exact search; ``hops``
-        static, see :func:`splatreg._warm_nn.warm_nearest`)."""
+        warm-started from ``prev`` (the previous answers, or ``None``: exact search; ``hops``,
+        ``beyond``: see :func:`splatreg._warm_nn.warm_nearest`)."""
         raise NotImplementedError(f"{type(self).__name__} has no correspondence search")
+
+    def rejects_beyond(self, state):
+        """A distance beyond which this term drops every pair whatever its exact match (``None``:
+        it reads every exact match). A shared search may then skip exactness there."""
+        return None
 
     def linearize_matched(self, T, state, transform: str, match):
         """:meth:`linearize` with the correspondences ``match`` already found."""

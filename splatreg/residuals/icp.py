@@ -168,9 +168,14 @@ class ICP(PreparedResidual):
             return None
         return id(state.source_points), id(state.hop.ids)
 
-    def match(self, T, state: ICPState, prev, hops: int = 1):
+    def match(self, T, state: ICPState, prev, hops: int = 1, beyond=None):
         return warm_match(lambda q: self._search(state.index, q), T, state.source_points,
-                          state.hop, prev, hops)
+                          state.hop, prev, hops, beyond)
+
+    def rejects_beyond(self, state: ICPState):
+        # a pair beyond the cap only counts as "beyond the cap" (_select): its distance, its
+        # anchor and the overlap test (whose distance is the cap) do not read the exact value
+        return state.max_distance
 
     def linearize_matched(self, T, state: ICPState, transform: str, match):
         return self._eval(T, state, dof_of(transform), match)

@@ -218,9 +218,9 @@ class SDF(PreparedResidual):
             return None
         return id(state.source_points), id(state.hop.ids)
 
-    def match(self, T, state: SDFState, prev, hops: int = 1):
+    def match(self, T, state: SDFState, prev, hops: int = 1, beyond=None):
         return warm_match(lambda q: nearest(state.index, q), T, state.source_points, state.hop,
-                          prev, hops)
+                          prev, hops, beyond)
 
     def linearize_matched(self, T, state: SDFState, transform: str, match):
         return self._eval(T, state, dof_of(transform), match)

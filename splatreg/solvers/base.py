@@ -132,6 +132,14 @@ def _match_groups(objective: Objective) -> list:
     return list(groups.values())
 
 
+def _beyond(objective: Objective, group) -> Any:
+    """The distance every term of ``group`` rejects pairs beyond (one shared cap), or None."""
+    caps = [objective.residuals[k].rejects_beyond(objective.states[k]) for k in group]
+    if any(c is None for c in caps) or any(c is not caps[0] for c in caps):
+        return None
+    return caps[0]
+
+
 def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
     if match is None:
         rows, J = res.linearize(T, state, transform)
@@ -175,7 +183,7 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1)
     new_warm = []
     for s, group in enumerate(_match_groups(objective)):
         res, st = objective.residuals[group[0]], objective.states[group[0]]
-        m = res.match(T, st, None if warm is None else warm[s], hops)
+        m = res.match(T, st, None if warm is None else warm[s], hops, _beyond(objective, group))
         new_warm.append(m[0])
         matches.update({k: m for k in group})
     parts = []
