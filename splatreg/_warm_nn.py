@@ -140,18 +140,18 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
         qb, b2 = q[rows], best[rows]
         for _ in range(max(1, hops - 1)):
             b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2, beyond)
-        idx, dist = _scatter(best, rows, b2, live), _scatter(d2, rows, e2, live)
+        idx, sq = _scatter(best, rows, b2, live), _scatter(d2, rows, e2, live)
         bad = live & ~ok2
 
         def exact_few(_):
             sub = jnp.nonzero(bad, size=cap_c, fill_value=0)[0]
             r3, live3 = rows[sub], jnp.arange(cap_c) < jnp.sum(bad)
             i3, d3 = _brute(g, q[r3])
-            return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(dist), r3, d3, live3)
+            return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(sq), r3, d3, live3)
 
         n_bad = jnp.sum(bad)
         return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_c, 1, 2)),
-                          (lambda _: (idx, jnp.sqrt(dist)), exact_few, everything), None)
+                          (lambda _: (idx, jnp.sqrt(sq)), exact_few, everything), None)
 
     n_bad = jnp.sum(~ok)
     return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2)),

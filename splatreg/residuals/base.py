@@ -581,7 +581,8 @@ class PreparedResidual(Residual):
     def match(self, T, state, prev, hops: int = 1, beyond=None):
         """``(idx (n,), dist (n,))``: the nearest target anchor of each transformed source row,
         warm-started from ``prev`` (the previous answers, or ``None``: exact search; ``hops``,
-        ``beyond``: see :func:`splatreg._warm_nn.warm_nearest`)."""
+        ``beyond``: see :func:`splatreg._warm_nn.warm_nearest`). Called only for terms whose
+        :meth:`match_key` is not ``None``; a subclass that returns a key must implement it."""
         raise NotImplementedError(f"{type(self).__name__} has no correspondence search")
 
     def rejects_beyond(self, state):

@@ -27,7 +27,9 @@ import numpy as np
 
 from splatreg.core.types import Frame, Gaussians
 from splatreg.quality import QualityConfig, resolve_quality
-from splatreg.residuals.base import Residual, dof_of, points_of, resolve_robust, target_cache_scope
+from splatreg.residuals.base import (
+    Residual, dof_of, points_of, resolve_robust, spatial_order, target_cache_scope,
+)
 
 __all__ = [
     "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation",
@@ -330,8 +332,6 @@ def _spatially_ordered(residuals, states) -> tuple:
     cost's sums). Neighbouring rows then have neighbouring correspondences: the coarse stage's
     every-``k``-th row is an even subsample and its answers seed the full stage's search. Terms
     sharing a sample keep sharing one (permuted once)."""
-    from splatreg.residuals.base import spatial_order
-
     done, out = {}, []
     for r, st in zip(residuals, states):
         if getattr(r, "reorders_rows", False) and r.match_key(st) is not None:

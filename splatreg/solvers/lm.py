@@ -24,9 +24,10 @@ Each iteration (the four visible steps of ICP, inside the loop):
    lower (then ``lambda /= factor``), else keep ``T`` and ``lambda *= factor``; test convergence.
 
 The trial pose's linearisation is reused as the next iterate's when accepted, so one iteration
-costs one correspondence search and one assembly. Residual states that share an array (the ICP
-and SDF terms of one solve share the target's spatial index and the source sample) pass it to
-the compiled program once, so their identical nearest-neighbour searches are one computation.
+costs one correspondence search and one assembly. Terms that search the same target from the
+same source sample (the ICP and SDF terms of one solve) share one search per evaluation
+(:func:`~splatreg.solvers.base.evaluate`), warm-started from the previous iterate's answers
+(:mod:`splatreg._warm_nn`); shared arrays are passed to the compiled program once.
 
 Coarse to fine (``run_lm(coarse=...)``, what ``register`` uses from a cold start):
 :func:`lm_solve_coarse_to_fine` first solves on every ``stride``-th source row with loose
@@ -56,8 +57,8 @@ import numpy as np
 from splatreg.core import lie
 from splatreg.core.types import validate_transform
 from splatreg.solvers.base import (
-    DenseSolver, Evaluation, NormalEquations, Objective, Solver, evaluate, prepare_objective,
-    prepared_dtype, tangent_scale,
+    DenseSolver, Evaluation, NormalEquations, Objective, Solver, _match_groups, evaluate,
+    prepare_objective, prepared_dtype, tangent_scale,
 )
 
 __all__ = [
@@ -293,8 +294,6 @@ def _fine_seeds(objective: Objective, warm, stride: int) -> tuple:
     """Start anchors of the full stage's searches: for each full row, the coarse answer of the
     nearer (in the source) of the two coarse rows around it (rows are in spatial order, so that
     anchor is a few point spacings from the row's own answer)."""
-    from splatreg.solvers.base import _match_groups
-
     out = []
     for group, w in zip(_match_groups(objective), warm):
         p = objective.states[group[0]].source_points
