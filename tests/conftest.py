@@ -3,12 +3,29 @@ import os
 from pathlib import Path
 
 import gc
+import tempfile
 import resource
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+# Compile time dominates the suite (a solve program takes seconds to compile, and every module
+# drops its programs when it ends, below). A persistent compilation cache lets a later module, a
+# second pytest-xdist worker and the CLI / notebook subprocesses load an identical program
+# instead of recompiling it. The key is the whole program plus compile options and versions, so a
+# hit is the same executable. SPLATREG_TEST_JAX_CACHE overrides the folder; "off" disables it.
+_JAX_CACHE = os.environ.get("SPLATREG_TEST_JAX_CACHE") or str(
+    Path(tempfile.gettempdir()) / f"splatreg-test-jax-cache-{os.getuid()}")
+if _JAX_CACHE != "off":
+    os.environ["SPLATREG_TEST_JAX_CACHE"] = _JAX_CACHE
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE  # subprocesses inherit it
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(4 << 30)
+    jax.config.update("jax_compilation_cache_dir", _JAX_CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_compilation_cache_max_size", 4 << 30)
 
 # The suite compiles several hundred XLA programs in one process. A full run once died with a
 # segfault inside an XLA compile (not reproducible on the module alone); give the main thread's

@@ -1,4 +1,6 @@
 """register / merge / Tracker / track: known-transform recovery, real scans, errors, buckets."""
+import contextlib
+
 import jax
 import numpy as np
 import pytest
@@ -165,41 +167,46 @@ def _bunny_gaussians(name, stride=4):
     return _BUNNY_CACHE[name]
 
 
-def test_similar_sizes_share_one_compiled_solve():
+@contextlib.contextmanager
+def _counting_compiles():
+    """Collects every XLA compile in the block: a backend compile, or a program served by the
+    persistent compilation cache the test session enables (a recompile all the same)."""
     compiles = []
 
-    def listener(event, duration, **kw):
+    def on_duration(event, duration, **kw):
         if event == "/jax/core/compile/backend_compile_duration":
             compiles.append(event)
 
+    def on_event(event, **kw):
+        if event == "/jax/compilation_cache/cache_hits":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
+    jax.monitoring.register_event_listener(on_event)
+    try:
+        yield compiles
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_duration)
+        jax.monitoring.unregister_event_listener(on_event)
+
+
+def test_similar_sizes_share_one_compiled_solve():
     a_t, a_s, _ = syn.make_pair("asymmetric", 3900, rotation_deg=10.0, seed=7)
     b_t, b_s, _ = syn.make_pair("asymmetric", 4050, rotation_deg=10.0, seed=8)
     register(a_t, a_s)  # warm: compiles once for this bucket
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with _counting_compiles() as compiles:
         register(b_t, b_s)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == [], f"{len(compiles)} recompilations for a similar size"
 
 
 def test_a_new_correspondence_cap_does_not_recompile():
     """``ICP.max_correspondence_distance`` is an array leaf: a feature-init voxel per call (or a
     user sweep over caps) reuses one compiled solve."""
-    compiles = []
-
-    def listener(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(event)
-
     t, s, _ = syn.make_pair("asymmetric", 3000, rotation_deg=10.0, seed=9)
     first = register(t, s, residuals=[ICP(point_to_plane=True, max_correspondence_distance=0.05)])
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with _counting_compiles() as compiles:
         tight = register(t, s, residuals=[ICP(point_to_plane=True,
                                               max_correspondence_distance=0.004)])
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == [], f"{len(compiles)} recompilations for a new cap"
     # and the new value is honoured (a tighter cap rejects more pairs)
     assert tight.info["residuals"][0]["n_valid"] < first.info["residuals"][0]["n_valid"]
