@@ -19,11 +19,14 @@ Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's lis
 times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
 ones, compacted into a buffer of ``Q / 16`` rows, test the whole list (``k`` anchors, 30 at full
 quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still uncertified (queries far
-from every anchor), compacted into ``max(16, 2^19 / M)`` rows (``M`` anchors), is compared with
+from every anchor), compacted into ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with
 every anchor (brute force). When a buffer overflows (a first iteration, a large step) every query goes
 through the exact ``search``. So the answer always equals the exact search's (distances
 are computed with the same expression; among exactly tied anchors the returned one may differ),
 and the cost follows how far the queries moved.
+
+:func:`greedy_nearest` is the approximate variant for a coarse stage: tier 1's hops without the
+certificate or any fallback (from a strided-anchor entry when there is no previous answer).
 """
 
 from __future__ import annotations
@@ -35,12 +38,13 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest"]
+__all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "greedy_nearest"]
 
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
-_BRUTE = 1 << 19  # brute-force tier: up to this many query-anchor distances per call
+_BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
 _MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
+_ENTRY = 256  # greedy search without a start: the nearest of this many strided anchors
 
 
 class HopGraph(eqx.Module):
@@ -99,13 +103,19 @@ def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
 
 def _brute(g: HopGraph, q):
     """Nearest valid anchor of a few queries by comparing every anchor (same distance
-    expression; ties: the lowest row)."""
+    expression; ties: the lowest row). A row minimum, then the first row attaining it: two
+    vectorised reductions (much faster on CPU than ``argmin``'s index-carrying one)."""
     p = g.points
     d2 = ((p[None, :, 0] - q[:, 0:1]) ** 2 + (p[None, :, 1] - q[:, 1:2]) ** 2
           + (p[None, :, 2] - q[:, 2:3]) ** 2)
     d2 = jnp.where(g.mask[None, :], d2, jnp.inf)
-    j = jnp.argmin(d2, axis=1).astype(jnp.int32)
-    return j, jnp.sqrt(jnp.take_along_axis(d2, j[:, None], 1)[:, 0])
+    m = jnp.min(d2, axis=1, keepdims=True)
+    if p.shape[0] < (1 << 24):  # row ids exact in a float32 iota
+        iota = jnp.arange(p.shape[0], dtype=jnp.float32)
+        j = jnp.min(jnp.where(d2 == m, iota, jnp.inf), axis=1).astype(jnp.int32)
+    else:
+        j = jnp.argmin(d2, axis=1).astype(jnp.int32)
+    return jnp.minimum(j, p.shape[0] - 1), jnp.sqrt(m[:, 0])
 
 
 def _scatter(base, rows, vals, live):
@@ -162,3 +172,41 @@ def first_nearest(search, q):
     """The exact search, in the dtype / layout :func:`warm_nearest` returns."""
     i, d = search(q)
     return i.astype(jnp.int32), d
+
+
+def _descend(g: HopGraph, q, start, hops: int):
+    """``hops`` greedy steps over the ``HOP_K`` lists: each moves to the list's nearest anchor
+    (the list holds its centre, so the distance never grows). ``(idx, d2)``."""
+    best, d2 = start, None
+    for _ in range(hops):
+        cand = g.near[best]
+        dd = jnp.where(g.mask[cand], _d2(g.points, cand, q[:, None, :]), jnp.inf)
+        j = jnp.argmin(dd, axis=1)
+        best = jnp.take_along_axis(cand, j[:, None], 1)[:, 0]
+        d2 = jnp.take_along_axis(dd, j[:, None], 1)[:, 0]
+    return best, d2
+
+
+def _entry(g: HopGraph, q):
+    """A start for queries with none: the nearest valid anchor among ``_ENTRY`` strided ones."""
+    m = g.points.shape[0]
+    rows = jnp.arange(0, m, max(1, m // _ENTRY), dtype=jnp.int32)
+    p = g.points[rows]
+    d2 = ((p[None, :, 0] - q[:, 0:1]) ** 2 + (p[None, :, 1] - q[:, 1:2]) ** 2
+          + (p[None, :, 2] - q[:, 2:3]) ** 2)
+    d2 = jnp.where(g.mask[rows][None, :], d2, jnp.inf)
+    return rows[jnp.argmin(d2, axis=1)]
+
+
+def greedy_nearest(g: HopGraph, q, prev=None, *, hops: int = 4):
+    """APPROXIMATE nearest anchor of each query: ``(idx int32 (Q,), dist (Q,))``.
+
+    ``hops`` greedy steps over the k-NN lists of ``g`` from ``prev`` (``None`` or ``-1``: from
+    the nearest of ``_ENTRY`` strided anchors). No certificate and no exact fallback: an answer
+    may be a local minimum of the distance over the graph (a query far off the surface, a
+    thin part). For the coarse stage of :func:`splatreg.solvers.lm.lm_solve_coarse_to_fine`,
+    whose pose only seeds the exact full-size stage. Pure, fixed-shape, jit-able.
+    """
+    start = _entry(g, q) if prev is None else jnp.where(prev >= 0, prev, _entry(g, q))
+    best, d2 = _descend(g, q, start.astype(jnp.int32), max(1, hops))
+    return best.astype(jnp.int32), jnp.sqrt(d2)

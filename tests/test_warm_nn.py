@@ -7,7 +7,7 @@ import pytest
 
 from splatreg import _warm_nn as wn
 from splatreg.core import lie
-from splatreg.residuals.base import anchor_knn
+from splatreg.residuals.base import anchor_knn, warm_match
 from splatreg.spatial_index import build_index, nearest
 from splatreg.synthetic import make_pair
 
@@ -140,6 +140,9 @@ def test_beyond_is_exact_within_the_cap_and_certified_beyond_it():
 
 
 def test_capped_register_matches_the_exact_search(monkeypatch):
+    """With a cap and a crop the truncated cost is so flat that the row summation order alone
+    moves the LM's stopping point by ~1e-4: compare with the exact search over the SAME
+    (spatially sorted) rows, which must give the identical solve."""
     from splatreg import register
     from splatreg.residuals import ICP
 
@@ -147,7 +150,52 @@ def test_capped_register_matches_the_exact_search(monkeypatch):
                                   seed=4)
     res = [ICP(point_to_plane=True, max_correspondence_distance=0.03)]
     warm = register(target, source, residuals=res)
-    monkeypatch.setattr(ICP, "match_key", lambda self, st: None)
+    monkeypatch.setattr(ICP, "match", lambda self, T, st, prev, hops=1, beyond=None: warm_match(
+        lambda q: self._search(st.index, q), T, st.source_points, st.hop, None))
     exact = register(target, source, residuals=res)
-    np.testing.assert_allclose(np.asarray(warm.T), np.asarray(exact.T), atol=2e-5)
-    assert warm.info["rmse"] == pytest.approx(exact.info["rmse"], rel=1e-4)
+    np.testing.assert_array_equal(np.asarray(warm.T), np.asarray(exact.T))
+    assert warm.info["n_iters"] == exact.info["n_iters"] > 5
+    assert warm.info["rmse"] == exact.info["rmse"]
+
+
+@pytest.mark.parametrize("start", ["entry", "prev"])
+def test_greedy_search_is_consistent_and_mostly_exact(start):
+    """The coarse stage's approximate search: every answer is a valid anchor at the returned
+    distance, never nearer than the true nearest, never farther than its start, and it finds
+    the exact answer for nearly every on-surface query (from a strided-anchor entry or from the
+    previous pose's answers)."""
+    tp, mask, index, g, sp, T = _setup(mask_every=7)
+    q = lie.act(T, sp)
+    prev = None
+    if start == "prev":
+        prev, _ = nearest(index, lie.act(lie.retract(T, jnp.asarray([0.01, 0, 0, 0, 0.02, 0],
+                                                                   T.dtype)), sp))
+    idx, dist = jax.jit(lambda q, p: wn.greedy_nearest(g, q, p, hops=8))(q, prev)
+    idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
+    want = _brute(tp, mask, q)
+    assert np.asarray(mask)[idx].all()
+    got = np.linalg.norm(np.asarray(tp, np.float64)[idx] - np.asarray(q, np.float64), axis=1)
+    np.testing.assert_allclose(got, dist, rtol=1e-5, atol=1e-7)
+    assert (dist >= want * (1 - 1e-6)).all()
+    assert np.mean(np.isclose(dist, want, rtol=1e-6)) > 0.95
+    if prev is not None:
+        d_start = np.linalg.norm(np.asarray(tp)[np.asarray(prev)] - np.asarray(q), axis=1)
+        assert (dist <= d_start * (1 + 1e-6)).all()
+
+
+def test_greedy_coarse_stage_reaches_the_exact_coarse_pose(monkeypatch):
+    """The coarse stage runs the greedy search; its pose only seeds the exact full stage, so the
+    solve ends where the exact-coarse solve does."""
+    from splatreg.residuals import ICP
+    from splatreg.solvers.lm import run_lm
+
+    target, source, T_gt = make_pair("asymmetric", 4000, rotation_deg=10.0, noise=0.001, seed=5)
+    res = [ICP(point_to_plane=True)]
+    T_g, info_g = run_lm(res, target, source, coarse=8)
+    monkeypatch.setattr(ICP, "approx_match", lambda self, T, st, prev, hops=4: self.match(
+        T, st, prev, 1))
+    T_e, info_e = run_lm(res, target, source, coarse=8)
+    assert info_g["coarse_iters"] > 0 and info_e["coarse_iters"] > 0
+    np.testing.assert_allclose(np.asarray(T_g), np.asarray(T_e), atol=5e-5)
+    err = np.linalg.norm(np.asarray(T_g, np.float64) - np.asarray(T_gt, np.float64))
+    assert err < 5e-3

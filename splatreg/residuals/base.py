@@ -411,18 +411,17 @@ def _parked(points, m: np.ndarray) -> np.ndarray:
 def anchor_knn(points, mask, k: int):
     """Exact k-NN lists of every row among the rows: ``(ids int32 (M, k'), dist (M, k'))``,
     ``k' = min(k, M)``, nearest first (each valid row lists itself first, then its nearest valid
-    rows; padded rows, parked far away, come after every valid one). Host-side (cKDTree on all
-    cores), once per target; shared by the normal estimation and the warm correspondence search
-    (:mod:`splatreg._warm_nn`) through the :class:`TargetCache`."""
-    from scipy.spatial import cKDTree
+    rows; padded rows, parked far away, come after every valid one). Host-side
+    (:func:`splatreg.geometry._search.host_self_knn`), once per target; shared by the normal
+    estimation and the warm correspondence search (:mod:`splatreg._warm_nn`) through the
+    :class:`TargetCache`."""
+    from splatreg.geometry._search import host_self_knn
 
     m = np.asarray(mask, bool)
-    pts = np.asarray(_parked(points, m), np.float64)
-    kk = min(int(k), pts.shape[0])
-    d, i = cKDTree(pts).query(pts, k=kk, workers=-1)
+    pts = _parked(points, m)
+    d, i = host_self_knn(pts, min(int(k), pts.shape[0]))
     dt = np.dtype(jnp.asarray(points).dtype)
-    return (jnp.asarray(np.reshape(i, (-1, kk)).astype(np.int32)),
-            jnp.asarray(np.reshape(d, (-1, kk)).astype(dt)))
+    return jnp.asarray(i.astype(np.int32)), jnp.asarray(d.astype(dt))
 
 
 def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
@@ -545,6 +544,16 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None):
     return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond)
 
 
+def greedy_match(T, source_points, hop, prev, hops: int = 4):
+    """APPROXIMATE nearest target anchor of each ``T``-moved source row:
+    :func:`splatreg._warm_nn.greedy_nearest` over ``hop`` from ``prev`` (``None``: from a
+    strided-anchor start)."""
+    from splatreg._warm_nn import greedy_nearest
+
+    q = jax.lax.stop_gradient(lie.act(T, source_points))
+    return greedy_nearest(hop, q, prev, hops=hops)
+
+
 def target_work(target, mask, key, fn):
     """``fn()`` through the active :class:`TargetCache` (plain ``fn()`` when none is active).
 
@@ -584,6 +593,12 @@ class PreparedResidual(Residual):
         ``beyond``: see :func:`splatreg._warm_nn.warm_nearest`). Called only for terms whose
         :meth:`match_key` is not ``None``; a subclass that returns a key must implement it."""
         raise NotImplementedError(f"{type(self).__name__} has no correspondence search")
+
+    def approx_match(self, T, state, prev, hops: int = 4):
+        """:meth:`match` without the exactness guarantee, for a coarse stage: ``hops`` greedy
+        steps over the target's k-NN lists from ``prev`` (:func:`greedy_match`). This default
+        runs the exact :meth:`match`."""
+        return self.match(T, state, prev, hops)
 
     def rejects_beyond(self, state):
         """A distance beyond which this term drops every pair whatever its exact match (``None``:

@@ -169,7 +169,8 @@ def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
     return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), rows.stats
 
 
-def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1) -> Evaluation:
+def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
+             exact: bool = True) -> Evaluation:
     """Assemble the weighted, robustified normal equations and cost at pose ``T``.
 
     ``ref_scales`` (``(n_res,)``) are the robust scales of the current iterate: ``cost_ref`` uses
@@ -179,13 +180,17 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1)
     share ONE nearest-neighbour search per pose; ``warm`` (an earlier evaluation's ``warm``)
     starts each search from that pose's answers (:mod:`splatreg._warm_nn`: the answers stay
     exact, only the cost changes; ``hops`` static, see :func:`splatreg._warm_nn.warm_nearest`).
-    ``None`` searches from scratch.
+    ``None`` searches from scratch. ``exact=False`` (static) runs each shared search as the
+    residual's :meth:`~splatreg.residuals.base.PreparedResidual.approx_match` instead: ``hops``
+    greedy steps over the target's k-NN lists, no exactness guarantee (a coarse stage).
     """
     matches = {}
     new_warm = []
     for s, group in enumerate(_match_groups(objective)):
         res, st = objective.residuals[group[0]], objective.states[group[0]]
-        m = res.match(T, st, None if warm is None else warm[s], hops, _beyond(objective, group))
+        prev = None if warm is None else warm[s]
+        m = res.match(T, st, prev, hops, _beyond(objective, group)) if exact \
+            else res.approx_match(T, st, prev, hops)
         new_warm.append(m[0])
         matches.update({k: m for k in group})
     parts = []

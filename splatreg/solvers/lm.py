@@ -32,7 +32,11 @@ same source sample (the ICP and SDF terms of one solve) share one search per eva
 Coarse to fine (``run_lm(coarse=...)``, what ``register`` uses from a cold start):
 :func:`lm_solve_coarse_to_fine` first solves on every ``stride``-th source row with loose
 tolerances, then on all rows from that pose, in one compiled program. Far from the optimum the
-correspondence searches are slowest (queries off the surface); the sample takes those iterations.
+exact correspondence searches are slowest (queries off the surface, which no local certificate
+covers), so the coarse stage runs an APPROXIMATE search instead: greedy descent over the target's
+k-NN lists (:func:`splatreg._warm_nn.greedy_nearest`; about 98% of its answers are the exact
+ones, the rest a nearby anchor). Its pose only seeds the full stage, whose searches are exact,
+so the solution is still a fixed point of the exact nearest-neighbour problem.
 
 Stopping (``info["stop_reason"]``): ``"converged_step"`` (an accepted step with scaled norm
 ``<= xtol``, or a rejected one ``<= 100 xtol``: the damped Gauss-Newton direction cannot lower
@@ -146,13 +150,15 @@ def _grad_small(ev: Evaluation, scale, params: LMParams):
     return g <= params.gtol * ev.cost + jnp.finfo(ev.cost.dtype).tiny
 
 
-def _step(objective: Objective, solver: Solver, params: LMParams, scale, c: _Carry) -> _Carry:
+def _step(objective: Objective, solver: Solver, params: LMParams, scale, c: _Carry,
+          exact: bool = True) -> _Carry:
     ev = c.ev
     delta = solver.solve(NormalEquations(ev.H, ev.g, c.lam, _damping_diag(ev.H)))
     finite_step = jnp.all(jnp.isfinite(delta))
     delta = jnp.where(finite_step, delta, 0)
     T_try = lie.retract(c.T, delta)
-    ev_try = evaluate(objective, T_try, ev.scales, ev.warm)
+    ev_try = evaluate(objective, T_try, ev.scales, ev.warm,
+                      hops=1 if exact else _COARSE_HOPS, exact=exact)
     accept = finite_step & jnp.isfinite(ev_try.cost) & (ev_try.cost_ref < ev.cost)
     step = jnp.linalg.norm(delta / scale)
     decrease = ev.cost - ev_try.cost_ref
@@ -202,15 +208,17 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
     return _lm_loop(objective, T0, params, max_iters, solver, warm)[0]
 
 
-def _lm_loop(objective, T0, params, max_iters, solver, warm):
-    """:func:`lm_solve` returning ``(LMResult, final Evaluation.warm)``."""
+def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True):
+    """:func:`lm_solve` returning ``(LMResult, final Evaluation.warm)``; ``exact=False``: the
+    greedy correspondence search of a coarse stage (see :func:`lm_solve_coarse_to_fine`)."""
     dtype = prepared_dtype(objective)
     params = lm_params(dtype) if params is None else params
     solver = DenseSolver() if solver is None else solver
     T0 = jnp.asarray(T0, dtype)
     scale = tangent_scale(objective.length_scale, objective.dof, dtype)
     # seeds are neighbouring rows' answers, not the rows' own: a few greedy hops each
-    ev0 = evaluate(objective, T0, None, warm, hops=_SEED_HOPS)
+    ev0 = evaluate(objective, T0, None, warm, hops=_SEED_HOPS if exact else _ENTRY_HOPS,
+                   exact=exact)
     reason0 = jnp.where(~jnp.isfinite(ev0.cost), NONFINITE,
                         jnp.where(_grad_small(ev0, scale, params), CONVERGED_GRADIENT, RUNNING))
     hist = jnp.full((max_iters + 1,), jnp.nan, dtype).at[0].set(ev0.cost)
@@ -218,7 +226,7 @@ def _lm_loop(objective, T0, params, max_iters, solver, warm):
                 jnp.asarray(reason0, jnp.int32), hist, jnp.asarray(jnp.inf, dtype))
     c = jax.lax.while_loop(
         lambda c: (c.reason == RUNNING) & (c.it < max_iters),
-        lambda c: _step(objective, solver, params, scale, c), c0,
+        lambda c: _step(objective, solver, params, scale, c, exact), c0,
     )
     reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
     cov, ok = _covariance(c.ev.H, scale)
@@ -238,6 +246,8 @@ def _result(c: _Carry, reason, cov, ok, converged) -> LMResult:
 _lm_jit = eqx.filter_jit(lm_solve)
 
 _SEED_HOPS = 3  # greedy hops from a neighbouring row's answer (see _fine_seeds)
+_COARSE_HOPS = 4  # coarse stage: greedy hops from the previous iterate's answers
+_ENTRY_HOPS = 8  # coarse stage: greedy hops from a strided-anchor start (first evaluation)
 _COARSE_XTOL = 1e-4  # a coarse stage stops at this scaled step (its optimum is a sample's)
 _COARSE_FTOL = 1e-6
 
@@ -271,8 +281,8 @@ def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = 
                             max_iters: int = 50, solver: Solver | None = None,
                             stride: int = 8):
     """Two LM stages in one program: every ``stride``-th source row first (loose tolerances:
-    scaled step ``1e-4``, relative decrease ``1e-6``), then all rows from that pose with
-    ``params``.
+    scaled step ``1e-4``, relative decrease ``1e-6``; the greedy approximate correspondence
+    search), then all rows from that pose with ``params`` (exact searches).
 
     Far from the optimum most of the iterations happen on the cheap sample, and the full-size
     correspondence searches start near the surface, where they are fastest. Each stage has
@@ -284,7 +294,7 @@ def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = 
     loose = params._replace(xtol=jnp.maximum(params.xtol, _COARSE_XTOL).astype(dtype),
                             ftol=jnp.maximum(params.ftol, _COARSE_FTOL).astype(dtype))
     coarse, warm = _lm_loop(coarsen_objective(objective, stride), T0, loose, max_iters, solver,
-                            None)
+                            None, exact=False)
     T1 = jnp.where(jnp.all(jnp.isfinite(coarse.T)), coarse.T, jnp.asarray(T0, dtype))
     return lm_solve(objective, T1, params, max_iters=max_iters, solver=solver,
                     warm=_fine_seeds(objective, warm, stride)), coarse
