@@ -150,3 +150,23 @@ def test_index_path_equals_kdtree_path(rng):
 def test_bad_inputs_raise(points, kwargs, match):
     with pytest.raises(ValueError, match=match):
         estimate_anchor_normals(points, **kwargs)
+
+
+@pytest.mark.parametrize("backend", ["default", "scipy"])
+def test_host_self_knn_is_exact(backend, monkeypatch):
+    """The host k-NN behind the normals and the warm-search lists: pykdtree when installed,
+    scipy's cKDTree otherwise; both equal brute force."""
+    import sys
+
+    from splatreg.geometry._search import host_self_knn
+
+    if backend == "scipy":
+        monkeypatch.setitem(sys.modules, "pykdtree.kdtree", None)  # import fails -> cKDTree
+    p = np.random.default_rng(3).normal(size=(500, 3)).astype(np.float32)
+    d, i = host_self_knn(p, 12)
+    full = np.linalg.norm(p[:, None].astype(np.float64) - p[None].astype(np.float64), axis=-1)
+    want = np.sort(full, axis=1)[:, :12]
+    assert i.dtype == np.int64 and i.shape == (500, 12) and d.shape == (500, 12)
+    np.testing.assert_allclose(d, want, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.take_along_axis(full, i, 1), want, rtol=1e-6, atol=1e-7)
+    assert (i[:, 0] == np.arange(500)).all()

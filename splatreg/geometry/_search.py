@@ -3,7 +3,8 @@
 :func:`map_chunks` runs a row-block function over the leading axis with ``lax.map`` so the
 peak intermediate is ``(chunk_size, M)``, never ``(N, M)``. :func:`knn_brute` is the exact
 chunked ``cdist`` + ``top_k`` scan the truncated SDF field falls back to when no
-:class:`splatreg.spatial_index.SpatialIndex` is supplied.
+:class:`splatreg.spatial_index.SpatialIndex` is supplied. :func:`host_self_knn` is the exact
+host-side k-NN of a point set among itself (shell-level preparation: normals, neighbour lists).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["map_chunks", "knn_brute", "pairwise_sq_dists"]
+__all__ = ["map_chunks", "knn_brute", "pairwise_sq_dists", "host_self_knn"]
 
 
 def map_chunks(fn, xs, chunk_size: int):
@@ -87,3 +88,27 @@ def _as_int(x, name: str) -> int:
     if not ok:
         raise ValueError(f"{name}: expected a positive integer, got {x!r}")
     return int(x)
+
+
+def host_self_knn(points, k: int):
+    """Exact k-NN of every row of ``points`` among the rows, on the host:
+    ``(dist float64 (M, k), idx int64 (M, k))``, nearest first (each row lists itself first
+    unless it has exact duplicates). ``k`` must be ``<= M``.
+
+    Uses ``pykdtree`` (an OpenMP k-d tree, ~1.3x faster here) when it is installed, else
+    ``scipy.spatial.cKDTree`` on every core. Both are exact; among exactly tied neighbours the
+    order may differ between them.
+    """
+    p = np.ascontiguousarray(np.asarray(points, np.float64))
+    try:
+        from pykdtree.kdtree import KDTree
+    except ImportError:  # optional speed-up
+        KDTree = None
+    if KDTree is not None:
+        d, i = KDTree(p).query(p, k=int(k))
+    else:
+        from scipy.spatial import cKDTree
+
+        d, i = cKDTree(p).query(p, k=int(k), workers=-1)
+    m = p.shape[0]
+    return np.reshape(d, (m, -1)), np.reshape(i, (m, -1)).astype(np.int64)

@@ -5,7 +5,7 @@ when no normals are given. It runs once per target (outside any solver loop):
 
 1. **Neighbours.** The ``knn`` nearest anchors of every anchor (the anchor itself included):
    through a prebuilt :class:`splatreg.spatial_index.SpatialIndex` when ``index`` is given,
-   otherwise an exact ``scipy.spatial.cKDTree`` query (scipy ships with jax).
+   otherwise an exact host k-d tree query (:func:`splatreg.geometry._search.host_self_knn`).
 2. **PCA** (:func:`pca_normals`, a jit-able kernel): the unit eigenvector of the smallest
    eigenvalue of each neighbourhood's covariance. Its sign is arbitrary.
 3. **Orientation** (``orient=``):
@@ -60,9 +60,14 @@ def pca_normals(points, neighbour_idx):
     eigenvalue formula, then the null vector of ``C - lambda_min I`` as the longest cross
     product of its rows), several times faster than a batched ``eigh`` on CPU.
     """
-    nb = points[neighbour_idx]
-    x = nb - jnp.mean(nb, axis=1, keepdims=True)
-    cov = jnp.einsum("mki,mkj->mij", x, x, precision=jax.lax.Precision.HIGHEST) / nb.shape[1]
+    k = neighbour_idx.shape[1]
+    xs = []
+    for ax in range(3):  # one gather per coordinate: (M, k) planes fuse into the sums below
+        v = points[:, ax][neighbour_idx]
+        xs.append(v - jnp.mean(v, axis=1, keepdims=True))
+    c = {(i, j): jnp.sum(xs[i] * xs[j], axis=1) / k for i in range(3) for j in range(i, 3)}
+    cov = jnp.stack([jnp.stack([c[min(i, j), max(i, j)] for j in range(3)], -1)
+                     for i in range(3)], 1)
     return _smallest_eigvec(cov)
 
 
@@ -133,22 +138,30 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
     pts_j = jnp.asarray(pts)
     m = int(pts_j.shape[0])
     k = min(knn, m)
-    idx = _neighbours(pts_j, k, index) if neighbours is None else _given(neighbours, m, k)
-    normals = pca_normals(pts_j, jnp.asarray(idx))
+    if neighbours is None:
+        idx = _neighbours(pts_j, k, index)
+        dev = jnp.asarray(idx)
+    else:  # stays on the device unless the host needs it (propagation, return_neighbours)
+        idx, dev = None, _given(neighbours, m, k)
+    normals = pca_normals(pts_j, dev)
     if orient == "centroid":
         normals = orient_away_from(pts_j, normals, jnp.mean(pts_j, axis=0))
     else:
+        idx = np.asarray(dev, np.int64) if idx is None else idx
         signs = _propagated_signs(np.asarray(pts_j, np.float64), np.asarray(normals, np.float64),
                                   idx)
         normals = normals * jnp.asarray(signs, normals.dtype)[:, None]
-    return (normals, idx) if return_neighbours else normals
+    if not return_neighbours:
+        return normals
+    return normals, (np.asarray(dev, np.int64) if idx is None else idx)
 
 
-def _given(neighbours, m: int, k: int) -> np.ndarray:
-    idx = np.asarray(neighbours)
-    if idx.ndim != 2 or idx.shape[0] != m or idx.shape[1] < k:
-        raise ValueError(f"neighbours: expected ({m}, >= {k}) k-NN lists, got {idx.shape}")
-    return np.asarray(idx[:, :k], np.int64)
+def _given(neighbours, m: int, k: int):
+    """The first ``k`` columns of precomputed lists, as a device int32 array (shape checked)."""
+    shape = tuple(getattr(neighbours, "shape", np.shape(neighbours)))
+    if len(shape) != 2 or shape[0] != m or shape[1] < k:
+        raise ValueError(f"neighbours: expected ({m}, >= {k}) k-NN lists, got {shape}")
+    return jnp.asarray(neighbours)[:, :k].astype(jnp.int32)
 
 
 def _neighbours(pts, k: int, index) -> np.ndarray:
@@ -156,11 +169,9 @@ def _neighbours(pts, k: int, index) -> np.ndarray:
     if index is not None:
         idx, _ = index.knn(pts, k)
         return np.asarray(idx, np.int64)
-    from scipy.spatial import cKDTree
+    from splatreg.geometry._search import host_self_knn
 
-    p = np.asarray(pts, np.float64)
-    _, idx = cKDTree(p).query(p, k=k, workers=-1)
-    return np.asarray(idx, np.int64).reshape(len(p), k)
+    return host_self_knn(pts, k)[1]
 
 
 def _propagated_signs(p: np.ndarray, n: np.ndarray, idx: np.ndarray) -> np.ndarray:
