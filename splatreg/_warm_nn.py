@@ -101,14 +101,19 @@ def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
     return best, db2, ok
 
 
+def _d2_all(points, mask, q):
+    """``(Q, M)`` squared distances of queries ``q`` to every anchor (``inf`` where masked)."""
+    d2 = ((points[None, :, 0] - q[:, 0:1]) ** 2 + (points[None, :, 1] - q[:, 1:2]) ** 2
+          + (points[None, :, 2] - q[:, 2:3]) ** 2)
+    return jnp.where(mask[None, :], d2, jnp.inf)
+
+
 def _brute(g: HopGraph, q):
     """Nearest valid anchor of a few queries by comparing every anchor (same distance
     expression; ties: the lowest row). A row minimum, then the first row attaining it: two
     vectorised reductions (much faster on CPU than ``argmin``'s index-carrying one)."""
     p = g.points
-    d2 = ((p[None, :, 0] - q[:, 0:1]) ** 2 + (p[None, :, 1] - q[:, 1:2]) ** 2
-          + (p[None, :, 2] - q[:, 2:3]) ** 2)
-    d2 = jnp.where(g.mask[None, :], d2, jnp.inf)
+    d2 = _d2_all(p, g.mask, q)
     m = jnp.min(d2, axis=1, keepdims=True)
     if p.shape[0] < (1 << 24):  # row ids exact in a float32 iota
         iota = jnp.arange(p.shape[0], dtype=jnp.float32)
@@ -174,39 +179,29 @@ def first_nearest(search, q):
     return i.astype(jnp.int32), d
 
 
-def _descend(g: HopGraph, q, start, hops: int):
-    """``hops`` greedy steps over the ``HOP_K`` lists: each moves to the list's nearest anchor
-    (the list holds its centre, so the distance never grows). ``(idx, d2)``."""
-    best, d2 = start, None
-    for _ in range(hops):
-        cand = g.near[best]
-        dd = jnp.where(g.mask[cand], _d2(g.points, cand, q[:, None, :]), jnp.inf)
-        j = jnp.argmin(dd, axis=1)
-        best = jnp.take_along_axis(cand, j[:, None], 1)[:, 0]
-        d2 = jnp.take_along_axis(dd, j[:, None], 1)[:, 0]
-    return best, d2
-
-
 def _entry(g: HopGraph, q):
     """A start for queries with none: the nearest valid anchor among ``_ENTRY`` strided ones."""
     m = g.points.shape[0]
     rows = jnp.arange(0, m, max(1, m // _ENTRY), dtype=jnp.int32)
-    p = g.points[rows]
-    d2 = ((p[None, :, 0] - q[:, 0:1]) ** 2 + (p[None, :, 1] - q[:, 1:2]) ** 2
-          + (p[None, :, 2] - q[:, 2:3]) ** 2)
-    d2 = jnp.where(g.mask[rows][None, :], d2, jnp.inf)
-    return rows[jnp.argmin(d2, axis=1)]
+    return rows[jnp.argmin(_d2_all(g.points[rows], g.mask[rows], q), axis=1)]
 
 
 def greedy_nearest(g: HopGraph, q, prev=None, *, hops: int = 4):
     """APPROXIMATE nearest anchor of each query: ``(idx int32 (Q,), dist (Q,))``.
 
     ``hops`` greedy steps over the k-NN lists of ``g`` from ``prev`` (``None`` or ``-1``: from
-    the nearest of ``_ENTRY`` strided anchors). No certificate and no exact fallback: an answer
-    may be a local minimum of the distance over the graph (a query far off the surface, a
-    thin part). For the coarse stage of :func:`splatreg.solvers.lm.lm_solve_coarse_to_fine`,
-    whose pose only seeds the exact full-size stage. Pure, fixed-shape, jit-able.
+    the nearest of ``_ENTRY`` strided anchors): tier 1's hops (each moves to the nearest anchor
+    of the current one's list, which holds its centre, so the distance never grows) without the
+    certificate. No exact fallback: an answer may be a local minimum of the distance over the
+    graph (a query far off the surface, a thin part). For the coarse stage of
+    :func:`splatreg.solvers.lm.lm_solve_coarse_to_fine`, whose pose only seeds the exact
+    full-size stage. Pure, fixed-shape, jit-able.
     """
-    start = _entry(g, q) if prev is None else jnp.where(prev >= 0, prev, _entry(g, q))
-    best, d2 = _descend(g, q, start.astype(jnp.int32), max(1, hops))
+    if prev is None:
+        best = _entry(g, q)
+    else:  # the entry scan only when some row has no start (never inside an LM loop)
+        best = lax.cond(jnp.any(prev < 0), lambda p: jnp.where(p >= 0, p, _entry(g, q)),
+                        lambda p: p, prev.astype(jnp.int32))
+    for _ in range(max(1, hops)):
+        best, d2, _ = _hop(g, g.near, g.r_near, q, best)
     return best.astype(jnp.int32), jnp.sqrt(d2)
