@@ -10,7 +10,9 @@ Three parts, every peer in the same run, from the same starts:
    with the normals precomputed; Open3D point-to-point ICP; small_gicp GICP. ``register``
    reports its first call in the process (compile + run) and the median of ``--repeats`` warm
    calls, split into ``prepare_s`` (index, normals, sampling: paid on every call) and
-   ``solve_s`` (the compiled loop); peers the median of ``--repeats`` calls.
+   ``solve_s`` (the compiled loop); peers the median of ``--repeats`` calls. The calls run in
+   interleaved rounds (each method once per round) and ``vs_o3d_p2plane`` is the median over
+   rounds of the time relative to Open3D point-to-plane with its normals inside.
 2. **Known-transform grid** at each size of ``--sizes`` (5k, 20k, 50k; ``--quick`` 5k):
    rotations 5 / 30 / 90 / 120 deg about a seeded random axis, SE(3) cells (scale 1) and Sim(3)
    cells (scales 0.8 / 1.0 / 1.3), 0.2 % noise, independent resampling, ``--seeds`` seeds.
@@ -85,31 +87,50 @@ def speed(n: int, repeats: int) -> list[dict]:
     target, source, T_gt = make_pair("asymmetric", n, rotation_deg=10.0,
                                      translation=SPEED_TRANSLATION, noise=0.001, seed=0)
     tgt, src = np.asarray(target.means), np.asarray(source.means)
-    rows = []
-    for name, kw in (("splatreg register ICP p2plane", dict(residuals=[ICP(point_to_plane=True)])),
-                     ("splatreg register default (ICP + SDF)", {})):
-        _, first = _register(target, source, **kw)
-        runs = [_register(target, source, **kw) for _ in range(repeats)]
-        res = runs[-1][0]
-        tm = lambda k: statistics.median(r.info["timings"][k] for r, _ in runs)  # noqa: E731
-        warm = statistics.median(t for _, t in runs)
-        rows.append({"method": name, "first_s": first, "compile_s": first - warm, "time_s": warm,
-                     "prepare_s": tm("prepare_s"), "solve_s": tm("solve_s"),
-                     "iters": f"{res.info.get('coarse_iters', 0)}+{res.info['n_iters']}",
-                     **C.errors(res.T, T_gt)})
     T0 = C.centroid_start(tgt, src)
     big = 1e3 * C.bbox_diag(tgt)
     prepared = C.o3d_cloud(tgt, normals=True)
-    cases = [("open3d ICP p2plane (normals inside)", lambda: C.o3d_icp(
-                 tgt, src, T0, plane=True, max_dist=big)),
-             ("open3d ICP p2plane (normals precomputed)", lambda: C.o3d_icp(
-                 tgt, src, T0, plane=True, max_dist=big, target_cloud=prepared)),
-             ("open3d ICP p2p", lambda: C.o3d_icp(tgt, src, T0, plane=False, max_dist=big)),
-             ("small_gicp GICP", lambda: C.small_gicp_align(tgt, src, T0, max_dist=big))]
-    for name, fn in cases:
-        runs = [fn() for _ in range(repeats)]
-        rows.append({"method": name, "time_s": statistics.median(t for _, t in runs),
-                     **C.errors(runs[-1][0], T_gt)})
+
+    def ours(kw):
+        def run():
+            res, t = _register(target, source, **kw)
+            return res.T, t, res
+        return run
+
+    def peer(fn):
+        def run():
+            T, t = fn()
+            return T, t, None
+        return run
+
+    cases = [("splatreg register ICP p2plane", ours(dict(residuals=[ICP(point_to_plane=True)]))),
+             ("splatreg register default (ICP + SDF)", ours({})),
+             ("open3d ICP p2plane (normals inside)", peer(lambda: C.o3d_icp(
+                 tgt, src, T0, plane=True, max_dist=big))),
+             ("open3d ICP p2plane (normals precomputed)", peer(lambda: C.o3d_icp(
+                 tgt, src, T0, plane=True, max_dist=big, target_cloud=prepared))),
+             ("open3d ICP p2p", peer(lambda: C.o3d_icp(tgt, src, T0, plane=False, max_dist=big))),
+             ("small_gicp GICP", peer(lambda: C.small_gicp_align(tgt, src, T0, max_dist=big)))]
+    first = {name: fn()[1] for name, fn in cases}  # register: compile + run
+    # interleaved rounds (every method once per round), so a load change on this shared machine
+    # hits every method alike; ratios are medians of per-round ratios
+    runs = {name: [] for name, _ in cases}
+    for _ in range(repeats):
+        for name, fn in cases:
+            runs[name].append(fn())
+    rows = []
+    ref = runs["open3d ICP p2plane (normals inside)"]
+    for name, _ in cases:
+        rs = runs[name]
+        row = {"method": name, "time_s": statistics.median(t for _, t, _ in rs),
+               "vs_o3d_p2plane": statistics.median(t / r[1] for (_, t, _), r in zip(rs, ref))}
+        res = rs[-1][2]
+        if res is not None:
+            tm = lambda k: statistics.median(r.info["timings"][k] for _, _, r in rs)  # noqa: E731
+            row.update(first_s=first[name], compile_s=first[name] - row["time_s"],
+                       prepare_s=tm("prepare_s"), solve_s=tm("solve_s"),
+                       iters=f"{res.info.get('coarse_iters', 0)}+{res.info['n_iters']}")
+        rows.append(dict(row, **C.errors(rs[-1][0], T_gt)))
     return rows
 
 
@@ -256,9 +277,11 @@ def main(argv=None):
     if "speed" not in a.skip:
         out["speed"] = speed(n, repeats)
         save("speed")
-        print(f"\n## Speed targets: n = {n}, 10 deg start, SE(3), median of {repeats}\n")
-        print(C.markdown(out["speed"], ["method", "first_s", "compile_s", "time_s", "prepare_s",
-                                        "solve_s", "iters", "rot_err_deg", "trans_err"]))
+        print(f"\n## Speed targets: n = {n}, 10 deg start, SE(3), median of {repeats} "
+              "interleaved rounds\n")
+        print(C.markdown(out["speed"], ["method", "first_s", "compile_s", "time_s",
+                                        "vs_o3d_p2plane", "prepare_s", "solve_s", "iters",
+                                        "rot_err_deg", "trans_err"]))
     if "grid" not in a.skip:
         print("\nknown-transform grid:")
         kept = [r for r in out.get("grid", []) if r["n"] not in sizes]  # --update: other sizes

@@ -114,10 +114,13 @@ def pad_gaussians(g: Gaussians, size: int):
     n = len(g)
     mask = np.zeros(size, bool)
     mask[:n] = True
-    idx = np.concatenate([np.arange(n), np.zeros(size - n, int)])
 
     def pad(a):
-        return None if a is None else jnp.asarray(np.asarray(a)[idx])
+        if a is None:
+            return None
+        a = np.asarray(a)
+        return jnp.asarray(np.concatenate([a, np.repeat(a[:1], size - n, axis=0)]) if size > n
+                           else a)
 
     padded = Gaussians(pad(g.means), pad(g.quats), pad(g.scales), pad(g.opacities),
                        pad(g.colors), g.log_scales, None)

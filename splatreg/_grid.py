@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 SB_BITS = 3
@@ -166,18 +167,15 @@ def sort_perm(keys, key_bits: int):
     return perm.astype(jnp.int32)
 
 
+def host_sort_perm(keys):
+    """:func:`sort_perm` of concrete non-negative int ``keys`` on the host: the same stable
+    permutation (ties by index). One NumPy sort of ``key << 32 | index`` (distinct values, so
+    any sort is stable): ~0.15 ms for 20k keys, where XLA's sort takes ~4 ms on CPU."""
+    k = np.asarray(keys).astype(np.int64)
+    return (np.sort((k << 32) | np.arange(k.size, dtype=np.int64)) & 0xFFFFFFFF).astype(np.int32)
+
+
 # --------------------------------------------------------------------------- build
-
-
-def _level(points, valid, origin, cell, n_sb: int):
-    """One grid level: anchors sorted by bucket (masked last) and the bucket start table."""
-    t = RES * n_sb
-    c = cell_coords(points, origin, 1 / cell)
-    b = jnp.where(valid, bucket_ids(c, n_sb), t)
-    perm = sort_perm(b, t.bit_length())
-    counts = jnp.zeros((t + 1,), jnp.int32).at[b].add(1)
-    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:t], dtype=jnp.int32)])
-    return points[perm], perm, start, c
 
 
 def leaf_count(m: int) -> int:
@@ -185,21 +183,50 @@ def leaf_count(m: int) -> int:
     return -(-int(m) // LEAF)
 
 
-def _leaves(points, valid, origin, cell, shift):
-    """Anchors sorted along a Hilbert curve (masked last) and the box of each leaf.
+def grid_keys(points, valid, cell, n_sb: int) -> dict:
+    """The two sort keys of :func:`build_grid` (traceable): ``bucket`` (masked rows: ``T``,
+    after every bucket; ``bucket_bits`` bits) and ``hilbert`` (the leaf order, on a half-cell
+    grid; masked rows after every code; ``hilbert_bits`` bits), with the ``origin`` and the
+    ordering grid's ``order_shift`` they were computed from."""
+    dt = points.dtype
+    t = RES * n_sb
+    big = jnp.asarray(jnp.finfo(dt).max, dt)
+    origin = jnp.min(jnp.where(valid[:, None], points, big), 0)
+    origin = jnp.where(jnp.any(valid), origin, jnp.zeros((3,), dt))
+    c = cell_coords(points, origin, 1 / cell)
+    extent = jnp.max(jnp.where(valid[:, None], c, 0))
+    shift = jnp.sum((2 * extent + 1) >> (_ORDER_BITS + jnp.arange(22, dtype=jnp.int32)) > 0)
+    shift = shift.astype(jnp.int32)
+    h = cell_coords(points, origin, 2 / cell)
+    code = hilbert_codes(jnp.clip(h >> shift, 0, (1 << _ORDER_BITS) - 1))
+    return dict(bucket=jnp.where(valid, bucket_ids(c, n_sb), t),
+                hilbert=jnp.where(valid, code, 1 << (3 * _ORDER_BITS)),
+                origin=origin, order_shift=shift)
 
-    Leaf ``j`` is sorted positions ``j * LEAF .. j * LEAF + LEAF - 1``; its box is the tight
-    bounding box of its valid anchors (``+inf`` / ``-inf`` corners when it holds none)."""
-    m, dt = points.shape[0], points.dtype
-    c = cell_coords(points, origin, 2 / cell)
-    code = hilbert_codes(jnp.clip(c >> shift, 0, (1 << _ORDER_BITS) - 1))
-    perm = sort_perm(jnp.where(valid, code, 1 << (3 * _ORDER_BITS)), 3 * _ORDER_BITS + 1)
-    srt, ok = points[perm], valid[perm]
-    pad = leaf_count(m) * LEAF - m
-    big = jnp.asarray(jnp.inf, dt)
-    lo = jnp.concatenate([jnp.where(ok[:, None], srt, big), jnp.full((pad, 3), big, dt)])
-    hi = jnp.concatenate([jnp.where(ok[:, None], srt, -big), jnp.full((pad, 3), -big, dt)])
-    return (srt, perm, jnp.min(lo.reshape(-1, LEAF, 3), 1), jnp.max(hi.reshape(-1, LEAF, 3), 1))
+
+def key_bits(n_sb: int) -> tuple:
+    """Bit widths of :func:`grid_keys`' ``(bucket, hilbert)`` keys (for :func:`sort_perm`)."""
+    return (RES * n_sb).bit_length(), 3 * _ORDER_BITS + 1
+
+
+def grid_from_perms(points, valid, keys: dict, perm_bucket, perm_hilbert, n_sb: int) -> dict:
+    """:func:`build_grid` from its keys and their stable sorting permutations (traceable)."""
+    dt = points.dtype
+    t = RES * n_sb
+    counts = jnp.zeros((t + 1,), jnp.int32).at[keys["bucket"]].add(1)
+    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:t], dtype=jnp.int32)])
+    # leaves: runs of LEAF Hilbert-ordered anchors, each with the tight box of its valid ones
+    srt, ok = points[perm_hilbert], valid[perm_hilbert]
+    pad = leaf_count(points.shape[0]) * LEAF - points.shape[0]
+    inf = jnp.asarray(jnp.inf, dt)
+    lo = jnp.concatenate([jnp.where(ok[:, None], srt, inf), jnp.full((pad, 3), inf, dt)])
+    hi = jnp.concatenate([jnp.where(ok[:, None], srt, -inf), jnp.full((pad, 3), -inf, dt)])
+    both = jnp.concatenate([points[perm_bucket], srt])
+    return dict(sx=both[:, 0], sy=both[:, 1], sz=both[:, 2],
+                perm=jnp.concatenate([perm_bucket, perm_hilbert]).astype(jnp.int32),
+                start=start, leaf_lo=jnp.min(lo.reshape(-1, LEAF, 3), 1),
+                leaf_hi=jnp.max(hi.reshape(-1, LEAF, 3), 1), origin=keys["origin"],
+                order_shift=keys["order_shift"])
 
 
 def build_grid(points, valid, cell, n_sb: int) -> dict:
@@ -207,19 +234,12 @@ def build_grid(points, valid, cell, n_sb: int) -> dict:
 
     ``sx/sy/sz/perm`` are ``(2M,)``: the bucket-sorted anchors, then the Hilbert-sorted ones
     (the leaf order); ``start`` is ``(T + 1,)``; ``leaf_lo`` / ``leaf_hi`` are
-    ``(ceil(M / LEAF), 3)``."""
-    dt = points.dtype
-    big = jnp.asarray(jnp.finfo(dt).max, dt)
-    origin = jnp.min(jnp.where(valid[:, None], points, big), 0)
-    origin = jnp.where(jnp.any(valid), origin, jnp.zeros((3,), dt))
-    s0, p0, start, c = _level(points, valid, origin, cell, n_sb)
-    extent = jnp.max(jnp.where(valid[:, None], c, 0))
-    shift = jnp.sum((2 * extent + 1) >> (_ORDER_BITS + jnp.arange(22, dtype=jnp.int32)) > 0)
-    shift = shift.astype(jnp.int32)
-    s1, p1, lo, hi = _leaves(points, valid, origin, cell, shift)
-    srt = jnp.concatenate([s0, s1])
-    return dict(sx=srt[:, 0], sy=srt[:, 1], sz=srt[:, 2], perm=jnp.concatenate([p0, p1]),
-                start=start, leaf_lo=lo, leaf_hi=hi, origin=origin, order_shift=shift)
+    ``(ceil(M / LEAF), 3)``. (:class:`splatreg.spatial_index.SpatialIndex` runs the same three
+    steps with the two sorts on the host when the points are concrete.)"""
+    keys = grid_keys(points, valid, cell, n_sb)
+    bb, hb = key_bits(n_sb)
+    return grid_from_perms(points, valid, keys, sort_perm(keys["bucket"], bb),
+                           sort_perm(keys["hilbert"], hb), n_sb)
 
 
 # --------------------------------------------------------------------------- boxes

@@ -19,8 +19,8 @@ Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's lis
 times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
 ones, compacted into a buffer of ``Q / 16`` rows, test the whole list (``k`` anchors, 30 at full
 quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still uncertified (queries far
-from every anchor), compacted into ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with
-every anchor (brute force). When a buffer overflows (a first iteration, a large step) every query goes
+from every anchor), compacted into 16, 64 or 128 rows when they fit, else ``max(16, 2^22 / M)`` rows (``M``
+anchors), is compared with every anchor (brute force). When a buffer overflows (a first iteration, a large step) every query goes
 through the exact ``search``. So the answer always equals the exact search's (distances
 are computed with the same expression; among exactly tied anchors the returned one may differ),
 and the cost follows how far the queries moved.
@@ -43,6 +43,7 @@ __all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "g
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
 _BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
+_BRUTE_SMALL = (16, 64, 128)  # ... in the smallest of these buffers (rows) that holds them
 _MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
 _ENTRY = 256  # greedy search without a start: the nearest of this many strided anchors
 
@@ -60,22 +61,30 @@ class HopGraph(eqx.Module):
     mask: Any
 
 
-def _radius(ids, dist, mask, dtype):
-    full = jnp.any(~mask[ids], axis=1)  # a list holding a masked anchor holds every valid one
-    return jnp.where(full, jnp.inf, jnp.asarray(dist[:, -1], dtype))
+def _radius(last_id, last, mask, dtype):
+    # a list holding a masked anchor holds every valid one; masked anchors sort after every
+    # valid one (at distance inf), so the list's last entry tells
+    return jnp.where(mask[last_id], jnp.asarray(last, dtype), jnp.inf)
+
+
+def hop_graph(points, mask, ids, dist) -> HopGraph:
+    """:class:`HopGraph` from exact k-NN lists ``ids`` / ``dist`` ``(M, k)`` (nearest first, self
+    included, masked anchors after every valid one, as :func:`~splatreg.residuals.base.anchor_knn`
+    and :func:`~splatreg.spatial_index.knn_query` return them) over ``points`` with validity
+    ``mask``. Only two columns of ``dist`` are read (the
+    radii of the two list lengths), so host lists need not be moved to the device whole."""
+    kk = min(HOP_K, ids.shape[1])
+    return _hop_graph(points, mask, ids, dist[:, kk - 1], dist[:, -1])
 
 
 @jax.jit
-def hop_graph(points, mask, ids, dist) -> HopGraph:
-    """:class:`HopGraph` from exact k-NN lists ``ids`` / ``dist`` ``(M, k)`` (nearest first, self
-    included) over ``points`` with validity ``mask``."""
+def _hop_graph(points, mask, ids, last_near, last) -> HopGraph:
     mask = jnp.asarray(mask, bool)
     ids = jnp.asarray(ids, jnp.int32)
-    dist = jnp.asarray(dist)
     kk = min(HOP_K, ids.shape[1])
     dt = points.dtype
-    return HopGraph(ids[:, :kk], _radius(ids[:, :kk], dist[:, :kk], mask, dt), ids,
-                    _radius(ids, dist, mask, dt), points, mask)
+    return HopGraph(ids[:, :kk], _radius(ids[:, kk - 1], last_near, mask, dt), ids,
+                    _radius(ids[:, -1], last, mask, dt), points, mask)
 
 
 def _d2(points, rows, q):
@@ -158,15 +167,22 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
         idx, sq = _scatter(best, rows, b2, live), _scatter(d2, rows, e2, live)
         bad = live & ~ok2
 
-        def exact_few(_):
-            sub = jnp.nonzero(bad, size=cap_c, fill_value=0)[0]
-            r3, live3 = rows[sub], jnp.arange(cap_c) < jnp.sum(bad)
-            i3, d3 = _brute(g, q[r3])
-            return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(sq), r3, d3, live3)
+        def exact_few(size):
+            def run(_):
+                sub = jnp.nonzero(bad, size=size, fill_value=0)[0]
+                r3, live3 = rows[sub], jnp.arange(size) < jnp.sum(bad)
+                i3, d3 = _brute(g, q[r3])
+                return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(sq), r3, d3, live3)
+            return run
 
+        # the brute tier in two sizes: its cost is its buffer's, and usually a few rows need it
+        sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
         n_bad = jnp.sum(bad)
-        return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_c, 1, 2)),
-                          (lambda _: (idx, jnp.sqrt(sq)), exact_few, everything), None)
+        branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
+        for i, size in reversed(list(enumerate(sizes))):
+            branch = jnp.where((n_bad > 0) & (n_bad <= size), i + 1, branch)
+        return lax.switch(branch, [lambda _: (idx, jnp.sqrt(sq))]
+                          + [exact_few(size) for size in sizes] + [everything], None)
 
     n_bad = jnp.sum(~ok)
     return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2)),

@@ -39,11 +39,43 @@ _RADIUS_CHUNK = 4096  # queries per step of the looped :meth:`SpatialIndex.radiu
 
 
 @partial(jax.jit, static_argnames=("n_sb",))
-def _build(points, valid, cell, n_sb: int):
+def _build_traced(points, valid, cell, n_sb: int):
     """One program per (M, dtype): ``cell`` NaN means auto."""
-    spacing, auto_cell = _grid.estimate_spacing(points, valid)
-    cell = jnp.where(jnp.isnan(cell), auto_cell, cell).astype(points.dtype)
+    spacing, cell = _cell(points, valid, cell)
     return spacing, cell, _grid.build_grid(points, valid, cell, n_sb)
+
+
+def _cell(points, valid, cell):
+    spacing, auto_cell = _grid.estimate_spacing(points, valid)
+    return spacing, jnp.where(jnp.isnan(cell), auto_cell, cell).astype(points.dtype)
+
+
+@partial(jax.jit, static_argnames=("n_sb",))
+def _build_keys(points, valid, cell, n_sb: int):
+    spacing, cell = _cell(points, valid, cell)
+    return spacing, cell, _grid.grid_keys(points, valid, cell, n_sb)
+
+
+_from_perms = jax.jit(_grid.grid_from_perms, static_argnames=("n_sb",))
+
+
+_keys_only = jax.jit(_grid.grid_keys, static_argnames=("n_sb",))
+
+
+def _build(points, valid, cell, n_sb: int, spacing=None):
+    """``(spacing, cell, grid arrays)``. Concrete points: the two sorts run on the host
+    (:func:`splatreg._grid.host_sort_perm`, the same permutations, ~3x faster than XLA's sort
+    on CPU) between two compiled halves; traced points (an index built inside ``jit``): one
+    traced program. A given ``spacing`` (concrete, with a concrete ``cell``) skips the
+    estimate."""
+    if any(isinstance(x, jax.core.Tracer) for x in (points, valid, cell)):
+        return _build_traced(points, valid, cell, n_sb)
+    if spacing is None:
+        spacing, cell, keys = _build_keys(points, valid, cell, n_sb)
+    else:
+        keys = _keys_only(points, valid, cell, n_sb)
+    pb, ph = (_grid.host_sort_perm(keys[k]) for k in ("bucket", "hilbert"))
+    return spacing, cell, _from_perms(points, valid, keys, pb, ph, n_sb)
 
 
 def _check_cell(cell, dtype):
@@ -273,6 +305,23 @@ class SpatialIndex:
 
 jax.tree_util.register_pytree_node(
     SpatialIndex, SpatialIndex._tree_flatten, SpatialIndex._tree_unflatten)
+
+
+def index_with_spacing(points, cell, spacing, *, mask=None) -> SpatialIndex:
+    """A :class:`SpatialIndex` over concrete ``points`` whose ``cell`` and ``spacing`` the caller
+    already measured (the residuals measure them on the target's exact k-NN lists), skipping
+    the strided-sample estimate of the auto cell. Queries are exact for any positive cell."""
+    pts = jnp.asarray(validate_points(points, "points", allow_empty=False))
+    c = _check_cell(cell, pts.dtype)
+    if c is None:
+        raise ValueError("cell: expected a positive voxel edge, got None")
+    valid = _check_mask(mask, pts.shape[0])
+    n_sb = _grid.n_superblocks(pts.shape[0])
+    sp = jnp.asarray(spacing, pts.dtype)
+    _, _, grid = _build(pts, valid, c, n_sb, spacing=sp)
+    obj = object.__new__(SpatialIndex)
+    obj._set(pts, valid, c, sp, grid, n_sb)
+    return obj
 
 
 def build_index(g, cell=None, mask=None) -> SpatialIndex:

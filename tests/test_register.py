@@ -266,6 +266,7 @@ def test_merge_registers_fuses_and_dedupes():
 
 
 def test_tracker_warm_starts_and_resets(monkeypatch):
+    from splatreg import spatial_index as si_mod
     from splatreg.residuals import icp as icp_mod
 
     calls = {"index": 0, "normals": 0}
@@ -276,7 +277,9 @@ def test_tracker_warm_starts_and_resets(monkeypatch):
             return fn(*a, **kw)
         return wrapped
 
-    monkeypatch.setattr(icp_mod, "build_index", counting("index", icp_mod.build_index))
+    # the residuals build the target's index through either constructor (residuals.base)
+    for ctor in ("build_index", "index_with_spacing"):
+        monkeypatch.setattr(si_mod, ctor, counting("index", getattr(si_mod, ctor)))
     monkeypatch.setattr(icp_mod, "anchor_normals", counting("normals", icp_mod.anchor_normals))
     target = syn.asymmetric_object(N, seed=12)
     tr = Tracker(target, [ICP(point_to_plane=True)], max_iters=20)

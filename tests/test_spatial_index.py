@@ -523,3 +523,41 @@ def test_large_off_surface_match_ckdtree(kind):
         ref_d, ref_i = ref_d.reshape(n, k), ref_i.reshape(n, k)
         np.testing.assert_allclose(np.asarray(dist), ref_d, rtol=1e-5, atol=1e-6)
         assert (np.asarray(idx) == ref_i).mean() > 0.9999  # the rest: float ties within 1e-6
+
+
+def test_host_sorted_build_equals_the_traced_build(clouds):
+    """Concrete points sort on the host (one NumPy sort of ``key << 32 | index``), traced ones
+    with the in-graph radix sort: the same stable permutations, so the same index."""
+    from splatreg import _grid
+    from splatreg.spatial_index import _build, _build_traced
+
+    rng = np.random.default_rng(4)
+    keys = jnp.asarray(rng.integers(0, 50, 3000), jnp.int32)  # many ties
+    np.testing.assert_array_equal(_grid.host_sort_perm(keys),
+                                  np.asarray(jax.jit(_grid.sort_perm, static_argnums=1)(keys, 6)))
+    for name in ("surface", "clustered"):
+        pts = jnp.asarray(clouds[name][0])
+        valid = jnp.asarray(np.arange(M) % 5 != 0)
+        n_sb, cell = _grid.n_superblocks(M), jnp.asarray(jnp.nan, pts.dtype)
+        host, traced = _build(pts, valid, cell, n_sb), _build_traced(pts, valid, cell, n_sb)
+        for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(traced)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_index_with_measured_spacing_is_exact(clouds):
+    """An index whose cell / spacing come from the caller (the residuals measure them on the
+    target's k-NN lists) answers exactly, keeps the given spacing, and rejects a bad cell."""
+    from splatreg.spatial_index import index_with_spacing
+
+    pts = clouds["surface"][0]
+    q = clouds["surface"][1]
+    auto = build_index(pts)
+    for cell in (float(auto.cell), 0.5 * float(auto.cell), 3.0 * float(auto.cell)):
+        idx = index_with_spacing(pts, cell, 0.01, mask=np.arange(M) % 3 != 0)
+        assert float(idx.spacing) == pytest.approx(0.01) and float(idx.cell) == pytest.approx(cell)
+        ids, d = knn_query(idx, jnp.asarray(q), 5)
+        assert_knn_exact(pts, q, ids, d, 5, valid=np.arange(M) % 3 != 0)
+    with pytest.raises(ValueError, match="cell"):
+        index_with_spacing(pts, None, 0.01)
+    with pytest.raises(ValueError, match="cell"):
+        index_with_spacing(pts, -1.0, 0.01)

@@ -199,3 +199,69 @@ def test_greedy_coarse_stage_reaches_the_exact_coarse_pose(monkeypatch):
     np.testing.assert_allclose(np.asarray(T_g), np.asarray(T_e), atol=5e-5)
     err = np.linalg.norm(np.asarray(T_g, np.float64) - np.asarray(T_gt, np.float64))
     assert err < 5e-3
+
+
+@pytest.mark.parametrize("n_far", [3, 40, 100, 180])
+def test_every_brute_buffer_size_is_exact(n_far):
+    """Tier 3 compacts its rows into the smallest buffer that holds them (16, 64, 128 or the
+    full one): each size answers exactly."""
+    tp, mask, index, g, sp, T = _setup()
+    q = lie.act(T, sp)
+    prev, _ = nearest(index, q)
+    far = q.at[:n_far].set(q[:n_far] * 4.0)  # uncertifiable by any list: brute force
+    _, _, ok = wn._hop(g, g.ids, g.r_ids, far, prev)
+    assert int(jnp.sum(~ok)) >= n_far and int(jnp.sum(~ok)) <= q.shape[0] // wn._CAP_B
+    idx, dist = jax.jit(lambda q, p: wn.warm_nearest(_search(index), g, q, p))(far, prev)
+    _check(tp, mask, far, idx, dist)
+
+
+def test_anchor_knn_layout_with_scattered_padding():
+    """Valid rows list their exact nearest valid rows (self first); padded rows list only
+    themselves at distance 0; with fewer valid rows than columns the rest name a padded row at
+    distance inf. Distances are host arrays."""
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(300, 3)).astype(np.float32)
+    m = rng.random(300) > 0.3
+    ids, dist = anchor_knn(jnp.asarray(pts), jnp.asarray(m), 12)
+    ids = np.asarray(ids)
+    assert isinstance(dist, np.ndarray) and dist.dtype == np.float32 and ids.dtype == np.int32
+    v = np.flatnonzero(m)
+    full = np.linalg.norm(pts[v][:, None].astype(np.float64) - pts[v][None], axis=-1)
+    np.testing.assert_allclose(dist[v], np.sort(full, 1)[:, :12], rtol=1e-6, atol=1e-7)
+    assert m[ids[v]].all() and (ids[v, 0] == v).all()
+    pad = np.flatnonzero(~m)
+    assert (ids[pad] == pad[:, None]).all() and (dist[pad] == 0).all()
+    few = np.zeros(300, bool)
+    few[[5, 50, 70]] = True  # 3 valid rows, 12 columns
+    ids, dist = anchor_knn(jnp.asarray(pts), jnp.asarray(few), 12)
+    ids = np.asarray(ids)
+    assert set(ids[5, :3].tolist()) == {5, 50, 70} and not few[ids[5, 3:]].any()
+    assert np.isinf(dist[few][:, 3:]).all()
+
+
+def test_knn_cell_matches_the_index_estimate():
+    """The cell / spacing read off the k-NN lists estimate what the index's own strided-sample
+    estimate does (same definitions), and degenerate lists give ``None``."""
+    from splatreg import _grid
+    from splatreg.residuals.base import knn_cell
+
+    tp, mask, index, g, sp, T = _setup()
+    _, dist = anchor_knn(tp, mask, 30)
+    s, cell = knn_cell(dist, np.asarray(mask))
+    s_est, cell_est = (float(x) for x in _grid.estimate_spacing(tp, mask))
+    assert s == pytest.approx(s_est, rel=0.15) and cell == pytest.approx(cell_est, rel=0.15)
+    assert s <= cell <= 8 * s
+    assert knn_cell(dist[:, :8], np.asarray(mask)) is None  # lists too short for the cell
+    assert knn_cell(np.zeros((10, 30), np.float32), np.ones(10, bool)) is None  # coincident
+    dup = dist.copy()
+    dup[:, 1] = 0.0  # every row has an exact duplicate: the next positive distance counts
+    assert knn_cell(dup, np.asarray(mask))[0] == pytest.approx(float(np.median(dist[:, 2])),
+                                                               rel=1e-6)
+
+
+def test_spatial_order_host_sort_equals_the_traced_sort():
+    from splatreg.residuals.base import spatial_order
+
+    tp, mask, index, g, sp, T = _setup(mask_every=5)
+    np.testing.assert_array_equal(np.asarray(spatial_order(tp, mask)),
+                                  np.asarray(jax.jit(spatial_order)(tp, mask)))

@@ -92,20 +92,24 @@ def _as_int(x, name: str) -> int:
 
 def host_self_knn(points, k: int):
     """Exact k-NN of every row of ``points`` among the rows, on the host:
-    ``(dist float64 (M, k), idx int64 (M, k))``, nearest first (each row lists itself first
-    unless it has exact duplicates). ``k`` must be ``<= M``.
+    ``(dist (M, k), idx int64 (M, k))``, nearest first (each row lists itself first unless it
+    has exact duplicates). ``k`` must be ``<= M``.
 
     Uses ``pykdtree`` (an OpenMP k-d tree, ~1.3x faster here) when it is installed, else
     ``scipy.spatial.cKDTree`` on every core. Both are exact; among exactly tied neighbours the
-    order may differ between them.
+    order may differ between them. ``pykdtree`` searches float32 points in float32 (another
+    ~1.15x; the distances are then float32, as the device kernels compute them), everything
+    else in float64.
     """
-    p = np.ascontiguousarray(np.asarray(points, np.float64))
     try:
         from pykdtree.kdtree import KDTree
     except ImportError:  # optional speed-up
         KDTree = None
+    arr = np.asarray(points)
+    dt = np.float32 if KDTree is not None and arr.dtype == np.float32 else np.float64
+    p = np.ascontiguousarray(arr, dt)
     if KDTree is not None:
-        d, i = KDTree(p).query(p, k=int(k))
+        d, i = KDTree(p, leafsize=32).query(p, k=int(k))
     else:
         from scipy.spatial import cKDTree
 

@@ -333,9 +333,18 @@ def sample_rows(points, mask, n_points, seed: int = 0):
     return points[idx], mask[idx]
 
 
-@jax.jit
 def spatial_order(points, mask):
-    """Permutation putting the valid rows first, along a Hilbert curve over their bounding box."""
+    """Permutation putting the valid rows first, along a Hilbert curve over their bounding box
+    (the sort on the host when the inputs are concrete: the same permutation, faster on CPU)."""
+    from splatreg import _grid
+
+    if _is_traced(points) or _is_traced(mask):
+        return _grid.sort_perm(_order_keys(points, mask), 3 * _grid._ORDER_BITS + 1)
+    return jnp.asarray(_grid.host_sort_perm(_order_keys(points, mask)))
+
+
+@jax.jit
+def _order_keys(points, mask):
     from splatreg import _grid
 
     lo = jnp.min(jnp.where(mask[:, None], points, jnp.inf), 0)
@@ -345,8 +354,7 @@ def spatial_order(points, mask):
     top = (1 << _grid._ORDER_BITS) - 1
     c = jnp.floor((points - lo) * (top / jnp.maximum(ext, jnp.finfo(points.dtype).tiny)))
     c = jnp.clip(jnp.where(jnp.isfinite(c), c, 0), 0, top).astype(jnp.int32)
-    code = jnp.where(mask, _grid.hilbert_codes(c), 1 << (3 * _grid._ORDER_BITS))
-    return _grid.sort_perm(code, 3 * _grid._ORDER_BITS + 1)
+    return jnp.where(mask, _grid.hilbert_codes(c), 1 << (3 * _grid._ORDER_BITS))
 
 
 def point_jacobian(sR, p, dof: int):
@@ -410,18 +418,43 @@ def _parked(points, m: np.ndarray) -> np.ndarray:
 
 def anchor_knn(points, mask, k: int):
     """Exact k-NN lists of every row among the rows: ``(ids int32 (M, k'), dist (M, k'))``,
-    ``k' = min(k, M)``, nearest first (each valid row lists itself first, then its nearest valid
-    rows; padded rows, parked far away, come after every valid one). Host-side
-    (:func:`splatreg.geometry._search.host_self_knn`), once per target; shared by the normal
-    estimation and the warm correspondence search (:mod:`splatreg._warm_nn`) through the
-    :class:`TargetCache`."""
+    ``k' = min(k, M)``, nearest first; ``ids`` on the device, ``dist`` a host (numpy) array in
+    the points' dtype (its readers take a few columns). Each valid row lists itself first, then its nearest
+    valid rows; when fewer than ``k'`` rows are valid its remaining columns name a padded row
+    at distance ``inf`` (so :func:`splatreg._warm_nn.hop_graph` sees a list holding every valid
+    row). A padded row lists only itself, at distance 0. Host-side
+    (:func:`splatreg.geometry._search.host_self_knn` over the valid rows only), once per target;
+    shared by the normal estimation and the warm correspondence search (:mod:`splatreg._warm_nn`)
+    through the :class:`TargetCache`."""
     from splatreg.geometry._search import host_self_knn
 
     m = np.asarray(mask, bool)
-    pts = _parked(points, m)
-    d, i = host_self_knn(pts, min(int(k), pts.shape[0]))
+    pts = np.asarray(points)
+    n, kk = m.size, min(int(k), m.size)
+    valid = np.flatnonzero(m)
+    if valid.size == 0:
+        raise ValueError("target_mask: no valid target points")
     dt = np.dtype(jnp.asarray(points).dtype)
-    return jnp.asarray(i.astype(np.int32)), jnp.asarray(d.astype(dt))
+    if valid.size == n:
+        d, i = host_self_knn(pts, kk)
+        return jnp.asarray(i.astype(np.int32)), d.astype(dt, copy=False)
+    kv = min(kk, valid.size)
+    prefix = bool(m[:valid.size].all())  # the bucket padding: valid rows first
+    d_v, i_v = host_self_knn(pts[:valid.size] if prefix else pts[valid], kv)
+    i_v = i_v.astype(np.int32) if prefix else valid[i_v].astype(np.int32)
+    if kv < kk:  # fewer valid rows than columns: a padded row at distance inf
+        i_v = np.concatenate([i_v, np.full((valid.size, kk - kv), np.flatnonzero(~m)[0],
+                                           np.int32)], axis=1)
+        d_v = np.concatenate([d_v, np.full((valid.size, kk - kv), np.inf)], axis=1)
+    pad = np.flatnonzero(~m).astype(np.int32)
+    if prefix:
+        ids = np.concatenate([i_v, np.repeat(pad[:, None], kk, axis=1)])
+        dist = np.concatenate([d_v.astype(dt), np.zeros((pad.size, kk), dt)])
+    else:
+        ids = np.repeat(np.arange(n, dtype=np.int32)[:, None], kk, axis=1)
+        dist = np.zeros((n, kk), dt)
+        ids[valid], dist[valid] = i_v, d_v
+    return jnp.asarray(ids), dist
 
 
 def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
@@ -437,7 +470,8 @@ def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
     from splatreg.geometry.normals import estimate_anchor_normals
 
     m = np.asarray(mask, bool)
-    normals, nb = estimate_anchor_normals(jnp.asarray(_parked(points, m)), knn=knn, orient=orient,
+    pts = points if neighbours is not None else _parked(points, m)  # lists never cross padding
+    normals, nb = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
                                           return_neighbours=True, neighbours=neighbours)
     if not m.all():
         normals = _plus_z_where_padded(normals, jnp.asarray(m))
@@ -507,6 +541,51 @@ def target_cache_scope(cache: TargetCache | None = None):
         yield use
     finally:
         _ACTIVE_CACHE.reset(token)
+
+
+def target_index(target, target_mask, points, mask, knn: int):
+    """The target's :class:`~splatreg.spatial_index.SpatialIndex` through the active cache.
+
+    With concrete points its cell and spacing are read off the target's exact k-NN lists
+    (``("knn", knn)``, the lists :func:`hop_work` and the normals share) by
+    :func:`knn_cell`, instead of the index's own strided-sample estimate (the same quantities,
+    measured on every anchor). Traced points, or lists too short to measure the cell on:
+    :func:`splatreg.spatial_index.build_index`'s auto cell."""
+    from splatreg.spatial_index import build_index, index_with_spacing
+
+    def build():
+        if not (_is_traced(points) or _is_traced(mask)):
+            _, dist = target_work(target, target_mask, ("knn", knn),
+                                  lambda: anchor_knn(points, mask, knn))
+            measured = knn_cell(np.asarray(dist), np.asarray(mask, bool))  # host lists
+            if measured is not None:
+                return index_with_spacing(points, measured[1], measured[0], mask=mask)
+        return build_index(points, mask=mask)
+
+    return target_work(target, target_mask, ("index",), build)
+
+
+_CELL_COLUMN = 11  # the auto cell holds about 11 anchors within one cell of an anchor
+
+
+def knn_cell(dist: np.ndarray, mask: np.ndarray):
+    """``(spacing, cell)`` of an index measured on exact k-NN distance lists ``dist (M, k)``
+    (self first) over the valid rows: the median nearest-distinct-neighbour distance and the
+    median distance to the 11th other neighbour (the auto cell's definition), clamped to
+    ``[s, 8 s]``. ``None`` when the lists are too short or the points (nearly) coincide."""
+    if dist.shape[1] <= _CELL_COLUMN or not mask.any():
+        return None
+    pos, c = dist[mask, 1], dist[mask, _CELL_COLUMN]
+    dup = pos <= 0
+    if dup.any():  # exact duplicates: their nearest neighbour at a positive distance
+        d = dist[mask][dup, 1:]
+        pos[dup] = np.where(d > 0, d, np.inf).min(1)
+    pos, c = pos[np.isfinite(pos)], c[np.isfinite(c)]
+    if pos.size == 0 or c.size == 0:
+        return None
+    s = float(np.median(pos))
+    cell = float(np.clip(np.median(c), s, 8 * s))
+    return (s, cell) if s > 0 and np.isfinite(cell) and cell > 0 else None
 
 
 def hop_work(target, target_mask, points, mask, knn: int, index=None):

@@ -36,9 +36,9 @@ from splatreg.core import lie
 from splatreg.residuals.base import (
     PreparedResidual, Rows, anchor_normals, dof_of, greedy_match, hop_work, map_rows, mask_of,
     plane_jacobian, opt_float, opt_int, point_jacobian, points_of, sample_rows, source_work,
-    target_work, warm_match,
+    target_index, target_work, warm_match,
 )
-from splatreg.spatial_index import build_index, nearest
+from splatreg.spatial_index import nearest
 
 __all__ = ["ICP", "ICPState"]
 
@@ -105,9 +105,8 @@ class ICP(PreparedResidual):
         tmask = mask_of(target_mask, tp.shape[0], "target_mask")
         # target-side work goes through the active TargetCache (shared with an SDF term in the
         # same solve, and across a Tracker's frames)
-        index = target_work(target, target_mask, ("index",),
-                            lambda: build_index(tp, mask=None if target_mask is None else tmask))
         knn = self.knn or quality.knn
+        index = target_index(target, target_mask, tp, tmask, max(knn, quality.knn))
         hop, nb = hop_work(target, target_mask, tp, tmask, max(knn, quality.knn), index)
         normals = None
         if self.point_to_plane:

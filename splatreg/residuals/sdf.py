@@ -30,10 +30,10 @@ from splatreg.geometry.gaussian_sdf import _finalize, _trunc_block, sdf_field, s
 from splatreg.geometry.gaussian_sdf import _prepare as _sdf_inputs
 from splatreg.residuals.base import (
     PreparedResidual, Rows, anchor_normals, dof_of, greedy_match, hop_work, map_rows, mask_of,
-    opt_float, opt_int, plane_jacobian, points_of, sample_rows, source_work, target_work,
-    warm_match,
+    opt_float, opt_int, plane_jacobian, points_of, sample_rows, source_work, target_index,
+    target_work, warm_match,
 )
-from splatreg.spatial_index import build_index, nearest
+from splatreg.spatial_index import nearest
 
 __all__ = ["SDF", "SDFState", "auto_sdf_sigma"]
 
@@ -164,8 +164,7 @@ class SDF(PreparedResidual):
             sigma = self.sigma
         index, trunc = None, None
         if self.trunc_sigmas is not None:
-            index = target_work(target, target_mask, ("index",),
-                                lambda: build_index(anchors, mask=tmask))
+            index = target_index(target, target_mask, anchors, tmask, max(knn, quality.knn))
             trunc = jnp.asarray(self.trunc_sigmas, anchors.dtype)
         if self.neighbours != "graph":
             graph, hop = None, None

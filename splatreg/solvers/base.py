@@ -343,12 +343,17 @@ def _spatially_ordered(residuals, states) -> tuple:
             key = (id(st.source_points), id(st.source_mask))
             if key not in done:
                 perm = spatial_order(st.source_points, st.source_mask)
-                done[key] = (st, st.source_points[perm], st.source_mask[perm])
+                done[key] = (st,) + _take_rows(st.source_points, st.source_mask, perm)
             # (dataclasses.replace keeps every other field the same object: the terms still
             # share one index, one graph)
             st = dataclasses.replace(st, source_points=done[key][1], source_mask=done[key][2])
         out.append(st)
     return tuple(out)
+
+
+@jax.jit
+def _take_rows(points, mask, perm):
+    return points[perm], mask[perm]
 
 
 def prepared_dtype(objective: Objective):
