@@ -10,6 +10,7 @@ to a few bucket sizes (one compiled program per bucket), their normals and FPFH 
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -109,14 +110,23 @@ def _auto_voxel(points: np.ndarray, n_keypoints: int):
     """Voxel giving about ``n_keypoints`` keypoints (surfaces: count ~ 1 / voxel^2), and the
     keypoints ``voxel_downsample(points, voxel)`` when the search already made them (else
     ``None``)."""
-    v = 0.05 * float(np.sqrt(np.mean(np.sum((points - points.mean(0)) ** 2, -1))))
+    p = np.asarray(points, np.float64)
+    v = 0.05 * float(np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, -1))))
     for _ in range(8):
-        kp = voxel_downsample(points, v)
-        m = kp.shape[0]
+        m = _voxel_count(p, v)
         if abs(m / n_keypoints - 1.0) < 0.03:
-            return v, kp
+            return v, voxel_downsample(p, v)
         v *= math.sqrt(m / n_keypoints)
     return v, None
+
+
+def _voxel_count(p: np.ndarray, voxel: float) -> int:
+    """Number of occupied voxels: ``len(voxel_downsample(p, voxel))`` without the centroids."""
+    keys = np.floor(p / voxel).astype(np.int64)
+    keys -= keys.min(0, initial=0)
+    ext = keys.max(0, initial=0) + 1
+    flat = np.sort((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2])
+    return int(flat.size and 1 + np.count_nonzero(flat[1:] != flat[:-1]))
 
 
 def _default_keypoints(n_points: int) -> int:
@@ -154,14 +164,93 @@ def _fpfh_padded(cloud: Cloud, m: int, voxel: float):
     return fpfh_features(cloud.points, cloud.normals, idx, mask)
 
 
-@jax.jit
 def _radius_table(points, valid, radius):
     """``(B, 100)`` neighbour table of every keypoint among the valid ones: the nearest (at most
     ``_FPFH_MAX_NN``) within ``radius``, nearest first (ties: lower index first), the point
-    itself excluded; empty slots point at the row itself and are masked. Exact brute force on
-    device, in row blocks of 256 (keypoint clouds hold at most a few thousand points), with a
-    fixed width so one compiled program serves every cloud of a bucket. The same table as
-    :func:`splatreg.geometry.fpfh.radius_neighbours` up to that width's padding."""
+    itself excluded; empty slots point at the row itself and are masked; padded rows are empty.
+    The same table as :func:`splatreg.geometry.fpfh.radius_neighbours` up to that width's
+    padding. Concrete inputs: a host k-d tree query (:func:`_radius_table_host`, ~10x faster on
+    CPU); traced ones: the on-device brute force (:func:`_radius_table_device`). Both decide
+    "within" and order on the same float distance expression."""
+    if any(isinstance(x, jax.core.Tracer) for x in (points, valid, radius)):
+        return _radius_table_device(points, valid, radius)
+    idx, mask = _radius_table_host(np.asarray(points), np.asarray(valid, bool),
+                                   np.asarray(radius))
+    return jnp.asarray(idx), jnp.asarray(mask)
+
+
+def _radius_table_host(points: np.ndarray, valid: np.ndarray, radius):
+    """:func:`_radius_table` through a host k-d tree (pykdtree in the points' dtype, else scipy's
+    cKDTree): the nearest ``102`` valid keypoints of each valid one (itself, 100 and one
+    sentinel), cut at ``radius``, itself dropped. A row whose sentinel ties the 100th
+    neighbour (exact duplicates at the cap) is queried again with more neighbours, and rows
+    holding tied distances are ordered by index, as the device table is."""
+    b = points.shape[0]
+    idx = np.repeat(np.arange(b, dtype=np.int32)[:, None], _FPFH_MAX_NN, 1)
+    mask = np.zeros((b, _FPFH_MAX_NN), bool)
+    vi = np.flatnonzero(valid)
+    if vi.size < 2:
+        return idx, mask
+    p = np.ascontiguousarray(points[vi])
+    query = _tree_query(p)
+    r2 = np.asarray(radius, p.dtype) * np.asarray(radius, p.dtype)
+    rows, k = np.arange(vi.size), min(_FPFH_MAX_NN + 2, vi.size)
+    while rows.size:
+        d2, nb = query(rows, k)
+        sel, ok = _table_rows(d2, nb, rows, r2)
+        idx[vi[rows]], mask[vi[rows]] = np.where(ok, vi[sel], vi[rows, None]), ok
+        # a sentinel tied with the cap: a tied point may not have been returned
+        tie = (k < vi.size) & (d2[:, -1] <= r2) & (d2[:, -1] == d2[:, -2])
+        rows, k = rows[tie], min(2 * k, vi.size)
+    return idx, mask
+
+
+def _tree_query(p: np.ndarray):
+    """``query(rows, k) -> (d2, nb)``: squared distances and ids of the ``k`` nearest rows of
+    ``p`` to ``p[rows]``, nearest first."""
+    try:
+        from pykdtree.kdtree import KDTree
+
+        tree = KDTree(p)
+
+        def query(rows, k):
+            d2, nb = tree.query(np.ascontiguousarray(p[rows]), k=k, sqr_dists=True)
+            return np.reshape(d2, (rows.size, k)), np.reshape(nb, (rows.size, k)).astype(np.int64)
+    except ImportError:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(p)
+
+        def query(rows, k):
+            d, nb = tree.query(p[rows], k=k, workers=-1)
+            return (np.reshape(d * d, (rows.size, k)),
+                    np.reshape(nb, (rows.size, k)).astype(np.int64))
+    return query
+
+
+def _table_rows(d2, nb, rows, r2):
+    """``(ids, ok)`` ``(R, 100)`` of queried rows: their neighbours within ``r2``, nearest first
+    (ties: lower id first), the row itself dropped, padded (``ok`` False) past the last."""
+    keep = (d2 <= r2) & (nb != rows[:, None])
+    tied = np.flatnonzero(((np.diff(d2, axis=1) == 0) & keep[:, 1:]).any(1))
+    if tied.size:  # the tree's order among exactly tied distances is its own
+        o = np.lexsort((nb[tied], d2[tied]), axis=-1)
+        nb[tied], keep[tied] = (np.take_along_axis(a[tied], o, 1) for a in (nb, keep))
+    # drop the row itself and the cut, keeping the order: stable sort on "not kept"
+    o = np.argsort(~keep, axis=1, kind="stable")[:, :_FPFH_MAX_NN]
+    sel, ok = np.take_along_axis(nb, o, 1), np.take_along_axis(keep, o, 1)
+    if sel.shape[1] < _FPFH_MAX_NN:  # fewer valid keypoints than the table's width
+        w = _FPFH_MAX_NN - sel.shape[1]
+        sel = np.concatenate([sel, np.zeros((sel.shape[0], w), sel.dtype)], 1)
+        ok = np.concatenate([ok, np.zeros((ok.shape[0], w), bool)], 1)
+    return sel, ok
+
+
+@jax.jit
+def _radius_table_device(points, valid, radius):
+    """:func:`_radius_table` by exact brute force on device, in row blocks of 256 (keypoint
+    clouds hold at most a few thousand points), with a fixed width so one compiled program
+    serves every cloud of a bucket."""
     b = points.shape[0]
     rows = jnp.arange(b)
     r2 = radius * radius
@@ -247,7 +336,12 @@ def _prepare(target, source, transform, voxel, n_keypoints, describe: bool = Tru
     b = _bucket(max(len(kt), len(ks)))
     if 1 in (b - len(kt), b - len(ks)):  # a single padding row cannot keep the centroid
         b = _bucket(b + 1)
-    return _Prepared(fr, v, tn, sn, _keypoints(kt, b, v, dtype, describe),
-                     _keypoints(ks, b, v, dtype, describe))
+    # the two clouds' normals + FPFH are independent: the source's run in a second thread
+    # (k-d tree queries and compiled kernels release the GIL; ~1.3x on two cores)
+    with ThreadPoolExecutor(1, thread_name_prefix="splatreg-keypoints") as pool:
+        src = pool.submit(_keypoints, ks, b, v, dtype, describe)
+        keys_t = _keypoints(kt, b, v, dtype, describe)
+        keys_s = src.result()
+    return _Prepared(fr, v, tn, sn, keys_t, keys_s)
 
 

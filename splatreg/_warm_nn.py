@@ -51,7 +51,8 @@ _ENTRY = 256  # greedy search without a start: the nearest of this many strided 
 class HopGraph(eqx.Module):
     """The target anchors with their k-NN lists, as :func:`warm_nearest` reads them:
     ``near (M, K)`` the first ``HOP_K`` columns and ``ids (M, k)`` the whole lists (int32), their
-    certified radii ``r_near`` / ``r_ids (M,)``, ``points (M, 3)``, validity ``mask (M,)``."""
+    certified radii ``r_near`` / ``r_ids (M,)``, ``points (M, 3)`` (masked rows at ``+inf``, so
+    a distance to one is ``inf`` without a mask lookup), validity ``mask (M,)``."""
 
     near: Any
     r_near: Any
@@ -83,8 +84,9 @@ def _hop_graph(points, mask, ids, last_near, last) -> HopGraph:
     ids = jnp.asarray(ids, jnp.int32)
     kk = min(HOP_K, ids.shape[1])
     dt = points.dtype
+    far = jnp.where(mask[:, None], points, jnp.inf)  # masked anchors: never the nearest
     return HopGraph(ids[:, :kk], _radius(ids[:, kk - 1], last_near, mask, dt), ids,
-                    _radius(ids[:, -1], last, mask, dt), points, mask)
+                    _radius(ids[:, -1], last, mask, dt), far, mask)
 
 
 def _d2(points, rows, q):
@@ -98,7 +100,7 @@ def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
     """Best anchor of ``lists[start]`` for each query and whether it is certified:
     ``(idx, d2, ok)`` (with ``beyond``, also certified: "no anchor within ``beyond``")."""
     cand = lists[start]  # (Q, K)
-    d2 = jnp.where(g.mask[cand], _d2(g.points, cand, q[:, None, :]), jnp.inf)
+    d2 = _d2(g.points, cand, q[:, None, :])  # inf at masked anchors (parked at inf)
     j = jnp.argmin(d2, axis=1)
     best = jnp.take_along_axis(cand, j[:, None], 1)[:, 0]
     db2 = jnp.take_along_axis(d2, j[:, None], 1)[:, 0]

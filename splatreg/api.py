@@ -8,6 +8,7 @@ and packaged as a :class:`~splatreg.core.types.RegisterResult`.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import jax.numpy as jnp
@@ -23,6 +24,7 @@ __all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_
 log = logging.getLogger("splatreg")
 
 _INITS = ("fast", "global", "features", "robust", "learned")
+_SEED_POLISH_ITERS = 2  # init="fast": keypoint ICP steps on the RANSAC seed before the LM
 # The default SDF term reads the anchors within 3 kernel radii among the 16-NN list of each
 # query's nearest anchor (SDF neighbours="graph"): O(N k) per iteration instead of O(N M), one
 # nearest-neighbour search per query. Beyond 3 sigma a kernel weight is < 1.2% of its peak.
@@ -98,7 +100,9 @@ def _feature_init(init, tn, sn, transform):
     t0 = time.perf_counter()
     if init == "fast":
         try:
-            T, info = af.fast_init(tn, sn, transform=transform)
+            # the LM refines the seed next: 2 overlap-aware ICP steps on the keypoints instead of
+            # feature_align's 8 (same accuracy after the LM on the rotation grid, ~15 ms less)
+            T, info = af.fast_init(tn, sn, transform=transform, polish_iters=_SEED_POLISH_ITERS)
         except af.FeaturesUnavailable as e:  # documented fallback: "global", then identity
             log.info("init='fast': features unavailable (%s); falling back to 'global'", e)
             from splatreg.align import global_align
@@ -137,6 +141,35 @@ class _TargetState:
         self.c_t, self.L = cond.target_frame(target)
         self.tn, self.tmask = _prepare_side(target, self.c_t, self.L)
         self.cache = TargetCache()
+
+
+class _Prefetch:
+    """The target-side preparation of a solve (k-NN lists, index, normals: each residual's
+    ``prepare_target``) run in a background thread into a :class:`_TargetState`'s cache while
+    the caller computes the initial pose. The host k-NN search releases the GIL, so on a
+    machine with a spare core it costs almost nothing next to a feature / global init. A
+    failure here is dropped: the solve then prepares (and reports) it itself."""
+
+    def __init__(self, tstate, residuals, q):
+        self._thread = threading.Thread(target=self._run, args=(tstate, residuals, q),
+                                        name="splatreg-target-prefetch", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _run(tstate, residuals, q):
+        from splatreg.residuals.base import target_cache_scope
+
+        try:
+            with target_cache_scope(tstate.cache):
+                for r in residuals:
+                    ahead = getattr(r, "prepare_target", None)
+                    if ahead is not None:
+                        ahead(tstate.tn, quality=q, target_mask=tstate.tmask)
+        except Exception as e:  # noqa: BLE001 -- the solve prepares again and raises there
+            log.debug("target prefetch failed (%s); the solve prepares the target itself", e)
+
+    def join(self):
+        self._thread.join()
 
 
 def _solve(residuals, target, source, Tn0, norm, *, transform, backend, max_iters, q,
@@ -225,16 +258,27 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     _validate_pair(target, source, residuals, check_target=tstate is None)
     q = quality if isinstance(quality, QualityConfig) else resolve_quality(
         quality, target_anchors=_count(target), source_anchors=_count(source))
+    direct = isinstance(init, str) and init in ("features", "robust", "learned") and residuals is None
+    # a solve after a string init: its target preparation runs in a thread during the init
+    ahead = tstate is None and not direct and isinstance(init, str) and init in _INITS
+    if ahead:
+        tstate = _TargetState(target)
     if tstate is None:
         norm = cond.make_normalizer(target, source)
     else:
         norm = cond.Normalizer(tstate.c_t, cond.source_centroid(source, tstate.c_t), tstate.L)
-    Tn0, extra = _initial_pose(init, target, source, transform, norm, q)
-    direct = isinstance(init, str) and init in ("features", "robust", "learned") and residuals is None
+    res_list = None if direct else (
+        residuals if residuals is not None else default_residuals(target, q))
+    prefetch = _Prefetch(tstate, [cond.rescale_residual(r, norm) for r in res_list], q) \
+        if ahead else None
+    try:
+        Tn0, extra = _initial_pose(init, target, source, transform, norm, q)
+    finally:
+        if prefetch is not None:
+            prefetch.join()
     if direct:
         res = _package(norm.from_normalized(Tn0), _direct_info(extra), norm, transform, q, extra)
     else:
-        res_list = residuals if residuals is not None else default_residuals(target, q)
         Tn, info = _solve(res_list, target, source, Tn0, norm, transform=transform,
                           backend=backend, max_iters=max_iters, q=q, tstate=tstate, warm=warm)
         res = _package(norm.from_normalized(Tn), info, norm, transform, q, extra)

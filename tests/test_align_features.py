@@ -247,6 +247,28 @@ def test_fast_gate_through_register_lm():
     assert ok >= 19
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_keypoint_radius_table_host_equals_device(dtype):
+    """Concrete keypoints take the host k-d tree table, traced ones the device brute force:
+    the same table, exact duplicates (tied distances) and padding rows included."""
+    import jax.numpy as jnp
+
+    from splatreg._feature_prep import _radius_table, _radius_table_device
+
+    rng = np.random.default_rng(7)
+    b, n_valid = 512, 420
+    pts = rng.uniform(-1, 1, (b, 3))
+    pts[100:140] = pts[:40]  # exact duplicates: tied distances
+    pts[200:205] = pts[0]  # one point five more times
+    pts[n_valid:] = pts[3]
+    pts = pts.astype(dtype)
+    args = (jnp.asarray(pts), jnp.arange(b) < n_valid, jnp.asarray(0.9, dtype))
+    host, dev = _radius_table(*args), _radius_table_device(*args)
+    assert int(np.asarray(host[1]).sum(1).max()) == 100  # the cap is exercised
+    for a, d in zip(host, dev):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(d))
+
+
 @pytest.mark.parametrize("n_valid", [300, 512])
 def test_keypoint_radius_table_matches_the_radius_search(n_valid):
     """The on-device FPFH neighbour table (nearest <= 100 within the radius, padding rows and

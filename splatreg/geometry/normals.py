@@ -103,6 +103,12 @@ def orient_away_from(points, normals, center):
     return jnp.where((s < 0)[:, None], -normals, normals)
 
 
+@jax.jit
+def _pca_away_from_centroid(points, neighbour_idx):
+    """:func:`pca_normals` then :func:`orient_away_from` the centroid, in one program."""
+    return orient_away_from(points, pca_normals(points, neighbour_idx), jnp.mean(points, axis=0))
+
+
 def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = "propagate",
                             return_neighbours: bool = False, neighbours=None):
     """Outward unit normals for a set of anchors by k-NN PCA (see the module docstring).
@@ -143,10 +149,10 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
         dev = jnp.asarray(idx)
     else:  # stays on the device unless the host needs it (propagation, return_neighbours)
         idx, dev = None, _given(neighbours, m, k)
-    normals = pca_normals(pts_j, dev)
     if orient == "centroid":
-        normals = orient_away_from(pts_j, normals, jnp.mean(pts_j, axis=0))
+        normals = _pca_away_from_centroid(pts_j, dev)
     else:
+        normals = pca_normals(pts_j, dev)
         idx = np.asarray(dev, np.int64) if idx is None else idx
         signs = _propagated_signs(np.asarray(pts_j, np.float64), np.asarray(normals, np.float64),
                                   idx)

@@ -99,12 +99,13 @@ class ICP(PreparedResidual):
     def requires(self) -> frozenset:
         return frozenset({"target_points", "source_points"})
 
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
-        dof_of(transform)
+    def prepare_target(self, target, *, quality, target_mask=None):
+        """The target-only part of :meth:`prepare`: ``(points, mask, index, hop graph, k-NN
+        lists, normals)``, all through the active
+        :class:`~splatreg.residuals.base.TargetCache` (shared with an SDF term of the same
+        solve, across a Tracker's frames, and with a prefetch that ran it ahead)."""
         tp = points_of(target, "target")
         tmask = mask_of(target_mask, tp.shape[0], "target_mask")
-        # target-side work goes through the active TargetCache (shared with an SDF term in the
-        # same solve, and across a Tracker's frames)
         knn = self.knn or quality.knn
         index = target_index(target, target_mask, tp, tmask, max(knn, quality.knn))
         hop, nb = hop_work(target, target_mask, tp, tmask, max(knn, quality.knn), index)
@@ -114,6 +115,12 @@ class ICP(PreparedResidual):
             normals = target_work(target, target_mask, ("normals", knn, "centroid"),
                                   lambda: anchor_normals(tp, tmask, knn, orient="centroid",
                                                          neighbours=nb))
+        return tp, tmask, index, hop, nb, normals
+
+    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+        dof_of(transform)
+        tp, tmask, index, hop, _, normals = self.prepare_target(target, quality=quality,
+                                                                target_mask=target_mask)
         src = points_of(source, "source")
         n = self.n_points if self.n_points is not None else quality.n_points
         sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(

@@ -135,12 +135,13 @@ class SDF(PreparedResidual):
             need.add("target_gaussians")
         return frozenset(need)
 
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
-        dof_of(transform)
+    def prepare_target(self, target, *, quality, target_mask=None):
+        """The target-only part of :meth:`prepare`: ``(anchors, mask, hop graph, normals,
+        neighbour graph, opacity weights, sigma, index, trunc)``, through the active
+        :class:`~splatreg.residuals.base.TargetCache` (see ``ICP.prepare_target``)."""
         anchors = points_of(target, "target")
         tmask = mask_of(target_mask, anchors.shape[0], "target_mask")
         knn = self.knn or quality.knn
-        # target-side work through the active TargetCache (see residuals.base.TargetCache)
         hop, nb = hop_work(target, target_mask, anchors, tmask, max(knn, quality.knn))
         normals, graph = target_work(
             target, target_mask, ("normals+neighbours", knn, "propagate"),
@@ -166,6 +167,13 @@ class SDF(PreparedResidual):
         if self.trunc_sigmas is not None:
             index = target_index(target, target_mask, anchors, tmask, max(knn, quality.knn))
             trunc = jnp.asarray(self.trunc_sigmas, anchors.dtype)
+        return anchors, tmask, hop, normals, graph, weights, sigma, index, trunc
+
+    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+        dof_of(transform)
+        anchors, tmask, hop, normals, graph, weights, sigma, index, trunc = self.prepare_target(
+            target, quality=quality, target_mask=target_mask)
+        knn = self.knn or quality.knn
         if self.neighbours != "graph":
             graph, hop = None, None
         src = points_of(source, "source")
