@@ -169,9 +169,12 @@ def _radius_table(points, valid, radius):
     ``_FPFH_MAX_NN``) within ``radius``, nearest first (ties: lower index first), the point
     itself excluded; empty slots point at the row itself and are masked; padded rows are empty.
     The same table as :func:`splatreg.geometry.fpfh.radius_neighbours` up to that width's
-    padding. Concrete inputs: a host k-d tree query (:func:`_radius_table_host`, ~10x faster on
-    CPU); traced ones: the on-device brute force (:func:`_radius_table_device`). Both decide
-    "within" and order on the same float distance expression."""
+    padding. Concrete inputs: a host k-d tree query (:func:`_radius_table_host`, ~1.4x faster
+    than the device scan on CPU, tested equal to it, ties at the cap included); traced ones:
+    the on-device brute force (:func:`_radius_table_device`). The two compute the squared
+    distance each in its own code, so a neighbour within float rounding of the radius could
+    be decided differently (never observed).
+    """
     if any(isinstance(x, jax.core.Tracer) for x in (points, valid, radius)):
         return _radius_table_device(points, valid, radius)
     idx, mask = _radius_table_host(np.asarray(points), np.asarray(valid, bool),

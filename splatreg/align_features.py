@@ -6,7 +6,9 @@ mapping SOURCE points into the TARGET frame (the convention of :func:`splatreg.a
 
 * :func:`feature_align` ``mode="fast"`` (``register(init="fast")``): FPFH descriptors on
   voxel keypoints, ratio-test mutual-NN correspondences, one batched RANSAC call and a few
-  overlap-aware ICP steps on the keypoints. It returns only the SEED for the LM. When the
+  overlap-aware ICP steps on the keypoints (``polish_iters``: 8 here, 2 under
+  ``register(init="fast")``, whose LM refines the seed next). It returns only the SEED for the
+  LM. When the
   descriptors cannot be computed or RANSAC finds no consensus it raises
   :class:`FeaturesUnavailable`, so ``register`` can fall back to ``"global"``, then identity.
 * :func:`feature_align` ``mode="features"`` (``register(init="features")``): the complete
@@ -30,10 +32,11 @@ feature radii see the same object size at any scale; the ratio of the radii is t
 (``info["feature"]["scale_prior"]``, which assumes comparable coverage) and Umeyama RANSAC plus
 the scale-solving refine recover the rest. The voxel (``voxel=None``) is chosen so that the
 target has about ``n_keypoints`` keypoints (default: a quarter of its points, at most 1351);
-FPFH uses radius ``5 voxel`` (at most 100 neighbours, found through
-:class:`splatreg.spatial_index.SpatialIndex`), normals ``12``-NN PCA
+FPFH uses radius ``5 voxel`` (at most 100 neighbours: a host k-d tree query, or an exact
+on-device scan when traced), normals ``12``-NN PCA
 (:func:`splatreg.geometry.normals.estimate_anchor_normals`), RANSAC inlier distance
-``1.5 voxel``. Keypoint clouds are padded to a few bucket sizes (one compiled program each);
+``1.5 voxel``. The two clouds' normals and descriptors are computed in parallel threads.
+Keypoint clouds are padded to a few bucket sizes (one compiled program each);
 the internals live in the private modules ``_feature_prep`` (inputs, keypoints),
 ``_feature_stages`` (matching, RANSAC, sweep, refine, decision) and ``_feature_refine``
 (batched overlap-aware ICP kernels and their lookup grid).

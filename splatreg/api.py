@@ -233,7 +233,10 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     backend and 16k or more source samples it runs coarse to fine (a strided sample of >= 2048
     rows first, then every row: ``info["coarse_iters"]`` / ``info["coarse_stride"]``);
     ``info["n_iters"]`` counts the full-size iterations. Fixed robust scales and length
-    fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled with the clouds).
+    fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled with the clouds). After a
+    string ``init`` the solve's target preparation (k-NN lists, spatial index, normals) runs in
+    a background thread while the init computes the seed, so it is mostly hidden on a machine
+    with a spare core; the result is the same.
 
     Raises:
         ValueError: bad inputs, ``transform``, ``init``, ``quality``, ``backend`` or ``max_iters``.

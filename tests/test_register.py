@@ -312,3 +312,38 @@ def test_track_fast_path():
     _check(res, T_gt, target)
     with pytest.raises(ValueError, match="init"):
         track(target, source, None)
+
+
+def test_string_init_prepares_the_target_ahead_without_changing_the_result(monkeypatch):
+    """After a string init the solve's target preparation (k-NN lists, index, normals) runs in
+    a thread during the init; the solve then only hits the cache, and the pose is the one a
+    solve preparing the target itself returns (bit for bit)."""
+    from splatreg import api
+    from splatreg.residuals import base
+
+    target, source, _ = syn.make_pair("asymmetric", N, rotation_deg=40.0, noise=0.001, seed=8)
+    calls = []
+    real = base.anchor_knn
+    monkeypatch.setattr(base, "anchor_knn", lambda *a, **k: calls.append(1) or real(*a, **k))
+    kw = dict(init="fast", residuals=[ICP(point_to_plane=True)])
+    ahead = register(target, source, **kw)
+    assert len(calls) == 1  # once, in the prefetch thread; the solve was served from the cache
+    monkeypatch.setattr(api._Prefetch, "_run", staticmethod(lambda *a: None))  # no prefetch
+    itself = register(target, source, **kw)
+    assert len(calls) == 2  # the solve prepared the target itself
+    np.testing.assert_array_equal(ahead.T, itself.T)
+    assert ahead.info["n_iters"] == itself.info["n_iters"]
+    monkeypatch.undo()
+    # a failing prefetch is dropped: the solve prepares (and reports) the target itself
+    first = []
+    real_ahead = ICP.prepare_target
+
+    def fails_once(self, *a, **k):
+        if not first:
+            first.append(1)
+            raise RuntimeError("prefetch failure")
+        return real_ahead(self, *a, **k)
+
+    monkeypatch.setattr(ICP, "prepare_target", fails_once)
+    np.testing.assert_array_equal(register(target, source, **kw).T, itself.T)
+    assert first == [1]
