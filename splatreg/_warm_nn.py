@@ -18,12 +18,13 @@ its radius is infinite.
 Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's list, ``hops``
 times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
 ones, compacted into a buffer of ``Q / 16`` rows, test the whole list (``k`` anchors, 30 at full
-quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still uncertified (queries far
-from every anchor), compacted into 16, 64 or 128 rows when they fit, else ``max(16, 2^22 / M)`` rows (``M``
-anchors), is compared with every anchor (brute force). When a buffer overflows (a first iteration, a large step) every query goes
-through the exact ``search``. So the answer always equals the exact search's (distances
-are computed with the same expression; among exactly tied anchors the returned one may differ),
-and the cost follows how far the queries moved.
+quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still
+uncertified (queries far from every anchor), compacted into 16, 64 or 128 rows when they fit,
+else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor (brute force).
+When a buffer overflows (a first iteration, a large step) every query goes through the exact
+``search``. So the answer always equals the exact search's (distances are computed with the same
+expression; among exactly tied anchors the returned one may differ), and the cost follows how
+far the queries moved.
 
 :func:`greedy_nearest` is the approximate variant for a coarse stage: tier 1's hops without the
 certificate or any fallback (from a strided-anchor entry when there is no previous answer).

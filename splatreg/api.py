@@ -261,7 +261,8 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     _validate_pair(target, source, residuals, check_target=tstate is None)
     q = quality if isinstance(quality, QualityConfig) else resolve_quality(
         quality, target_anchors=_count(target), source_anchors=_count(source))
-    direct = isinstance(init, str) and init in ("features", "robust", "learned") and residuals is None
+    direct = (isinstance(init, str) and init in ("features", "robust", "learned")
+              and residuals is None)
     # a solve after a string init: its target preparation runs in a thread during the init
     ahead = tstate is None and not direct and isinstance(init, str) and init in _INITS
     if ahead:

@@ -419,10 +419,10 @@ def _parked(points, m: np.ndarray) -> np.ndarray:
 def anchor_knn(points, mask, k: int):
     """Exact k-NN lists of every row among the rows: ``(ids int32 (M, k'), dist (M, k'))``,
     ``k' = min(k, M)``, nearest first; ``ids`` on the device, ``dist`` a host (numpy) array in
-    the points' dtype (its readers take a few columns). Each valid row lists itself first, then its nearest
-    valid rows; when fewer than ``k'`` rows are valid its remaining columns name a padded row
-    at distance ``inf`` (so :func:`splatreg._warm_nn.hop_graph` sees a list holding every valid
-    row). A padded row lists only itself, at distance 0. Host-side
+    the points' dtype (its readers take a few columns). Each valid row lists itself first, then
+    its nearest valid rows; when fewer than ``k'`` rows are valid its remaining columns name a
+    padded row at distance ``inf`` (so :func:`splatreg._warm_nn.hop_graph` sees a list holding
+    every valid row). A padded row lists only itself, at distance 0. Host-side
     (:func:`splatreg.geometry._search.host_self_knn` over the valid rows only), once per target;
     shared by the normal estimation and the warm correspondence search (:mod:`splatreg._warm_nn`)
     through the :class:`TargetCache`."""
