@@ -97,11 +97,7 @@ def voxel_downsample(points, voxel: float) -> np.ndarray:
     p = np.asarray(points, np.float64)
     if not voxel > 0:
         raise ValueError(f"voxel: expected > 0, got {voxel!r}")
-    keys = np.floor(p / voxel).astype(np.int64)
-    keys -= keys.min(0, initial=0)
-    ext = keys.max(0, initial=0) + 1
-    flat = (keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2]
-    _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    _, inv, cnt = np.unique(_voxel_keys(p, voxel), return_inverse=True, return_counts=True)
     out = np.stack([np.bincount(inv, weights=p[:, k], minlength=cnt.size) for k in range(3)], 1)
     return out / cnt[:, None]
 
@@ -120,12 +116,17 @@ def _auto_voxel(points: np.ndarray, n_keypoints: int):
     return v, None
 
 
-def _voxel_count(p: np.ndarray, voxel: float) -> int:
-    """Number of occupied voxels: ``len(voxel_downsample(p, voxel))`` without the centroids."""
+def _voxel_keys(p: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 key per point: its voxel (grid anchored at the origin), x-major."""
     keys = np.floor(p / voxel).astype(np.int64)
     keys -= keys.min(0, initial=0)
     ext = keys.max(0, initial=0) + 1
-    flat = np.sort((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2])
+    return (keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2]
+
+
+def _voxel_count(p: np.ndarray, voxel: float) -> int:
+    """Number of occupied voxels: ``len(voxel_downsample(p, voxel))`` without the centroids."""
+    flat = np.sort(_voxel_keys(p, voxel))
     return int(flat.size and 1 + np.count_nonzero(flat[1:] != flat[:-1]))
 
 
@@ -210,25 +211,11 @@ def _radius_table_host(points: np.ndarray, valid: np.ndarray, radius):
 
 def _tree_query(p: np.ndarray):
     """``query(rows, k) -> (d2, nb)``: squared distances and ids of the ``k`` nearest rows of
-    ``p`` to ``p[rows]``, nearest first."""
-    try:
-        from pykdtree.kdtree import KDTree
+    ``p`` to ``p[rows]``, nearest first (:func:`splatreg.geometry._search.host_tree`)."""
+    from splatreg.geometry._search import host_tree
 
-        tree = KDTree(p)
-
-        def query(rows, k):
-            d2, nb = tree.query(np.ascontiguousarray(p[rows]), k=k, sqr_dists=True)
-            return np.reshape(d2, (rows.size, k)), np.reshape(nb, (rows.size, k)).astype(np.int64)
-    except ImportError:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(p)
-
-        def query(rows, k):
-            d, nb = tree.query(p[rows], k=k, workers=-1)
-            return (np.reshape(d * d, (rows.size, k)),
-                    np.reshape(nb, (rows.size, k)).astype(np.int64))
-    return query
+    tree = host_tree(p)
+    return lambda rows, k: tree(p[rows], k, squared=True)
 
 
 def _table_rows(d2, nb, rows, r2):

@@ -73,8 +73,8 @@ def hop_graph(points, mask, ids, dist) -> HopGraph:
     """:class:`HopGraph` from exact k-NN lists ``ids`` / ``dist`` ``(M, k)`` (nearest first, self
     included, masked anchors after every valid one, as :func:`~splatreg.residuals.base.anchor_knn`
     and :func:`~splatreg.spatial_index.knn_query` return them) over ``points`` with validity
-    ``mask``. Only two columns of ``dist`` are read (the
-    radii of the two list lengths), so host lists need not be moved to the device whole."""
+    ``mask``. Only two columns of ``dist`` are read (the radii of the two list lengths), so
+    host lists need not be moved to the device whole."""
     kk = min(HOP_K, ids.shape[1])
     return _hop_graph(points, mask, ids, dist[:, kk - 1], dist[:, -1])
 
@@ -113,11 +113,11 @@ def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
     return best, db2, ok
 
 
-def _d2_all(points, mask, q):
-    """``(Q, M)`` squared distances of queries ``q`` to every anchor (``inf`` where masked)."""
-    d2 = ((points[None, :, 0] - q[:, 0:1]) ** 2 + (points[None, :, 1] - q[:, 1:2]) ** 2
-          + (points[None, :, 2] - q[:, 2:3]) ** 2)
-    return jnp.where(mask[None, :], d2, jnp.inf)
+def _d2_all(points, q):
+    """``(Q, M)`` squared distances of queries ``q`` to every anchor of a :class:`HopGraph`
+    (``inf`` at masked ones: they are parked at ``+inf``)."""
+    return ((points[None, :, 0] - q[:, 0:1]) ** 2 + (points[None, :, 1] - q[:, 1:2]) ** 2
+            + (points[None, :, 2] - q[:, 2:3]) ** 2)
 
 
 def _brute(g: HopGraph, q):
@@ -125,7 +125,7 @@ def _brute(g: HopGraph, q):
     expression; ties: the lowest row). A row minimum, then the first row attaining it: two
     vectorised reductions (much faster on CPU than ``argmin``'s index-carrying one)."""
     p = g.points
-    d2 = _d2_all(p, g.mask, q)
+    d2 = _d2_all(p, q)
     m = jnp.min(d2, axis=1, keepdims=True)
     if p.shape[0] < (1 << 24):  # row ids exact in a float32 iota
         iota = jnp.arange(p.shape[0], dtype=jnp.float32)
@@ -178,7 +178,8 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
                 return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(sq), r3, d3, live3)
             return run
 
-        # the brute tier in two sizes: its cost is its buffer's, and usually a few rows need it
+        # the brute tier in the smallest buffer that holds its rows: its cost is the buffer's,
+        # and usually only a few rows need it
         sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
         n_bad = jnp.sum(bad)
         branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
@@ -202,7 +203,7 @@ def _entry(g: HopGraph, q):
     """A start for queries with none: the nearest valid anchor among ``_ENTRY`` strided ones."""
     m = g.points.shape[0]
     rows = jnp.arange(0, m, max(1, m // _ENTRY), dtype=jnp.int32)
-    return rows[jnp.argmin(_d2_all(g.points[rows], g.mask[rows], q), axis=1)]
+    return rows[jnp.argmin(_d2_all(g.points[rows], q), axis=1)]
 
 
 def greedy_nearest(g: HopGraph, q, prev=None, *, hops: int = 4):

@@ -157,12 +157,18 @@ class SpatialIndex:
     """
 
     def __init__(self, points, cell=None, *, mask=None):
+        self._init(points, cell, mask)
+
+    def _init(self, points, cell, mask, spacing=None):
+        """Validate and build (``spacing`` given, with a cell: no estimate, see
+        :func:`index_with_spacing`)."""
         pts = jnp.asarray(validate_points(points, "points", allow_empty=False))
         c = _check_cell(cell, pts.dtype)
         valid = _check_mask(mask, pts.shape[0])
         n_sb = _grid.n_superblocks(pts.shape[0])
         c = jnp.asarray(jnp.nan if c is None else c, pts.dtype)
-        spacing, cell_v, grid = _build(pts, valid, c, n_sb)
+        sp = None if spacing is None else jnp.asarray(spacing, pts.dtype)
+        spacing, cell_v, grid = _build(pts, valid, c, n_sb, spacing=sp)
         self._set(pts, valid, cell_v, spacing, grid, n_sb)
 
     def _set(self, points, mask, cell, spacing, grid, n_sb):
@@ -311,16 +317,10 @@ def index_with_spacing(points, cell, spacing, *, mask=None) -> SpatialIndex:
     """A :class:`SpatialIndex` over concrete ``points`` whose ``cell`` and ``spacing`` the caller
     already measured (the residuals measure them on the target's exact k-NN lists), skipping
     the strided-sample estimate of the auto cell. Queries are exact for any positive cell."""
-    pts = jnp.asarray(validate_points(points, "points", allow_empty=False))
-    c = _check_cell(cell, pts.dtype)
-    if c is None:
+    if cell is None:
         raise ValueError("cell: expected a positive voxel edge, got None")
-    valid = _check_mask(mask, pts.shape[0])
-    n_sb = _grid.n_superblocks(pts.shape[0])
-    sp = jnp.asarray(spacing, pts.dtype)
-    _, _, grid = _build(pts, valid, c, n_sb, spacing=sp)
     obj = object.__new__(SpatialIndex)
-    obj._set(pts, valid, c, sp, grid, n_sb)
+    obj._init(points, cell, mask, spacing)
     return obj
 
 

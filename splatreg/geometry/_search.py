@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["map_chunks", "knn_brute", "pairwise_sq_dists", "host_self_knn"]
+__all__ = ["map_chunks", "knn_brute", "pairwise_sq_dists", "host_tree", "host_self_knn"]
 
 
 def map_chunks(fn, xs, chunk_size: int):
@@ -90,29 +90,48 @@ def _as_int(x, name: str) -> int:
     return int(x)
 
 
-def host_self_knn(points, k: int):
-    """Exact k-NN of every row of ``points`` among the rows, on the host:
-    ``(dist (M, k), idx int64 (M, k))``, nearest first (each row lists itself first unless it
-    has exact duplicates). ``k`` must be ``<= M``.
+def host_tree(points):
+    """A host k-d tree over ``points``: ``query(queries, k, squared=False) -> (dist (Q, k),
+    idx int64 (Q, k))``, exact, nearest first (``squared``: squared distances).
 
-    Uses ``pykdtree`` (an OpenMP k-d tree, ~1.3x faster here) when it is installed, else
-    ``scipy.spatial.cKDTree`` on every core. Both are exact; among exactly tied neighbours the
-    order may differ between them. ``pykdtree`` searches float32 points in float32 (another
-    ~1.15x; the distances are then float32, as the device kernels compute them), everything
-    else in float64.
+    ``pykdtree`` (an OpenMP k-d tree, ~1.3x faster here) when it is installed, searching
+    float32 points in float32 (another ~1.15x; distances then float32, as the device kernels
+    compute them) and anything else in float64; else ``scipy.spatial.cKDTree`` in float64 on
+    every core. Among exactly tied neighbours the order may differ between them.
     """
     try:
         from pykdtree.kdtree import KDTree
     except ImportError:  # optional speed-up
         KDTree = None
     arr = np.asarray(points)
-    dt = np.float32 if KDTree is not None and arr.dtype == np.float32 else np.float64
-    p = np.ascontiguousarray(arr, dt)
     if KDTree is not None:
-        d, i = KDTree(p, leafsize=32).query(p, k=int(k))
+        p = np.ascontiguousarray(arr, np.float32 if arr.dtype == np.float32 else np.float64)
+        tree = KDTree(p, leafsize=32)
+
+        def search(q, k, squared):
+            return tree.query(np.ascontiguousarray(q, p.dtype), k=k, sqr_dists=squared)
     else:
         from scipy.spatial import cKDTree
 
-        d, i = cKDTree(p).query(p, k=int(k), workers=-1)
-    m = p.shape[0]
-    return np.reshape(d, (m, -1)), np.reshape(i, (m, -1)).astype(np.int64)
+        p = np.asarray(arr, np.float64)
+        tree = cKDTree(p)
+
+        def search(q, k, squared):
+            d, i = tree.query(np.asarray(q, np.float64), k=k, workers=-1)
+            return (d * d if squared else d), i
+
+    def query(queries, k: int, squared: bool = False):
+        n = np.shape(queries)[0]
+        d, i = search(queries, int(k), squared)
+        return np.reshape(d, (n, -1)), np.reshape(i, (n, -1)).astype(np.int64)
+
+    return query
+
+
+def host_self_knn(points, k: int):
+    """Exact k-NN of every row of ``points`` among the rows, on the host:
+    ``(dist (M, k), idx int64 (M, k))``, nearest first (each row lists itself first unless it
+    has exact duplicates). ``k`` must be ``<= M``. Through :func:`host_tree` (pykdtree when
+    installed, else scipy's cKDTree; float32 points searched in float32 by pykdtree)."""
+    p = np.asarray(points)
+    return host_tree(p)(p, k)
