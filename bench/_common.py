@@ -2,7 +2,7 @@
 
 * :func:`o3d_icp` / :func:`small_gicp_align` run the peers (Open3D ``registration_icp``
   point-to-point / point-to-plane, small_gicp ``align``) from a given start and return
-  ``(T, seconds)``; Open3D's target normals (k = 30 nearest, like splatreg's ICP normals) are
+  ``(T, seconds)``; Open3D's target normals (k = 30 nearest by default, ``normal_knn``) are
   estimated inside the timed call unless a prepared cloud is passed.
 * :func:`errors` / :func:`success`: rotation (deg), translation and scale error against the
   truth, and the accuracy gate of the registration issue.
@@ -58,25 +58,26 @@ def centroid_start(target_pts, source_pts) -> np.ndarray:
     return T
 
 
-def o3d_cloud(points, normals: bool = False):
+def o3d_cloud(points, normals: bool = False, normal_knn: int = NORMAL_KNN):
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     if normals:
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(normal_knn))
     return pc
 
 
 def o3d_icp(target_pts, source_pts, T0, *, plane: bool, max_dist: float, max_iters=100,
-            target_cloud=None):
-    """Open3D ICP; ``(T, seconds)``. Point-to-plane estimates target normals inside the timing
-    unless ``target_cloud`` (with normals) is given."""
+            target_cloud=None, normal_knn: int = NORMAL_KNN):
+    """Open3D ICP; ``(T, seconds)``. Point-to-plane estimates target normals (``normal_knn``
+    nearest) inside the timing unless ``target_cloud`` (with normals) is given."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     src = o3d_cloud(source_pts)
     t0 = time.perf_counter()
-    tgt = target_cloud if target_cloud is not None else o3d_cloud(target_pts, normals=plane)
+    tgt = target_cloud if target_cloud is not None else o3d_cloud(target_pts, normals=plane,
+                                                                  normal_knn=normal_knn)
     est = (reg.TransformationEstimationPointToPlane() if plane
            else reg.TransformationEstimationPointToPoint())
     res = reg.registration_icp(src, tgt, max_dist, np.asarray(T0, np.float64), est,

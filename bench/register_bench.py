@@ -6,8 +6,9 @@ Three parts, every peer in the same run, from the same starts:
    ``bench/solve_bench.py`` (independent surface samplings, 0.1 % noise, 10 deg about a random
    axis plus ~2 % of the diagonal of translation), SE(3). ``register`` with
    ``[ICP(point_to_plane=True)]`` and with the default residuals (ICP + SDF); Open3D
-   point-to-plane ICP with its normal estimation (k = 30) inside the timing and, separately,
-   with the normals precomputed; Open3D point-to-point ICP; small_gicp GICP. ``register``
+   point-to-plane ICP with its normal estimation inside the timing (k = 30, the reference
+   row, and k = 16, the neighbourhood of splatreg's full-quality normals) and, separately,
+   with the (k = 30) normals precomputed; Open3D point-to-point ICP; small_gicp GICP. ``register``
    reports its first call in the process (compile + run) and the median of ``--repeats`` warm
    calls, split into ``prepare_s`` (index, normals, sampling: paid on every call) and
    ``solve_s`` (the compiled loop); peers the median of ``--repeats`` calls. The calls run in
@@ -107,6 +108,8 @@ def speed(n: int, repeats: int) -> list[dict]:
              ("splatreg register default (ICP + SDF)", ours({})),
              ("open3d ICP p2plane (normals inside)", peer(lambda: C.o3d_icp(
                  tgt, src, T0, plane=True, max_dist=big))),
+             ("open3d ICP p2plane (normals inside, k = 16)", peer(lambda: C.o3d_icp(
+                 tgt, src, T0, plane=True, max_dist=big, normal_knn=16))),
              ("open3d ICP p2plane (normals precomputed)", peer(lambda: C.o3d_icp(
                  tgt, src, T0, plane=True, max_dist=big, target_cloud=prepared))),
              ("open3d ICP p2p", peer(lambda: C.o3d_icp(tgt, src, T0, plane=False, max_dist=big))),

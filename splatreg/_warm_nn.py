@@ -17,14 +17,18 @@ its radius is infinite.
 
 Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's list, ``hops``
 times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
-ones, compacted into a buffer of ``Q / 16`` rows, test the whole list (``k`` anchors, 30 at full
-quality: a larger certified radius) of their best (``max(1, hops - 1)`` hops); (3) what is still
-uncertified (queries far from every anchor), compacted into 16, 64 or 128 rows when they fit,
-else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor (brute force).
-When a buffer overflows (a first iteration, a large step) every query goes through the exact
-``search``. So the answer always equals the exact search's (distances are computed with the same
-expression; among exactly tied anchors the returned one may differ), and the cost follows how
-far the queries moved.
+ones, compacted into a buffer of ``Q / 16`` rows, test the whole list of their best when it is
+longer than ``HOP_K`` (``k`` anchors: a larger certified radius; ``max(1, hops - 1)`` hops);
+(3) with a ``box`` search (:func:`splatreg.spatial_index.nearest_within`), what is still
+uncertified, compacted into 64, 256, 512 or ``Q / 16`` rows, tests the anchors of the grid
+cells within its best distance so far (a box of at most 4 cells a side and 256 anchors,
+certified by its walls);
+(4) the rest (queries far from every anchor, dense boxes), compacted into 16, 64 or 128 rows
+when they fit, else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor
+(brute force). When a buffer overflows (a first iteration, a large step) every query goes
+through the exact ``search``. So the answer always equals the exact search's (distances are
+computed with the same expression; among exactly tied anchors the returned one may differ), and
+the cost follows how far the queries moved.
 
 :func:`greedy_nearest` is the approximate variant for a coarse stage: tier 1's hops without the
 certificate or any fallback (from a strided-anchor entry when there is no previous answer).
@@ -45,6 +49,7 @@ HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
 _BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
 _BRUTE_SMALL = (16, 64, 128)  # ... in the smallest of these buffers (rows) that holds them
+_BOX_SIZES = (64, 256, 512, 1 << 30)  # box tier buffers (rows; the last: the tier-2 buffer)
 _MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
 _ENTRY = 256  # greedy search without a start: the nearest of this many strided anchors
 
@@ -139,7 +144,7 @@ def _scatter(base, rows, vals, live):
     return base.at[jnp.where(live, rows, base.shape[0])].set(vals.astype(base.dtype), mode="drop")
 
 
-def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
+def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, box=None):
     """Exact nearest anchor of each query ``q (Q, 3)``: ``(idx int32 (Q,), dist (Q,))``.
 
     ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
@@ -147,7 +152,9 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
     ``hops`` tier-1 hops (static). ``beyond`` (a distance, for callers that reject every pair
     farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
     anchor, also farther than it (certified: every anchor is), instead of its exact one.
-    Pure, fixed-shape, jit-able (see the module docstring).
+    ``box(q, bound) -> (idx, dist, ok)`` (optional,
+    :func:`splatreg.spatial_index.nearest_within` over the same anchors): the box tier, before
+    the brute force. Pure, fixed-shape, jit-able (see the module docstring).
     """
     nq = q.shape[0]
     best = jnp.maximum(prev, 0).astype(jnp.int32)
@@ -155,7 +162,6 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
         best, d2, ok = _hop(g, g.near, g.r_near, q, best, beyond)
     ok = ok & (prev >= 0)
     cap_b = max(1, nq // _CAP_B)
-    cap_c = min(cap_b, max(16, _BRUTE // g.points.shape[0]))
 
     def everything(_):
         i, d = search(q)
@@ -164,33 +170,70 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None):
     def tier2(_):
         rows = jnp.nonzero(~ok, size=cap_b, fill_value=0)[0]
         live = jnp.arange(cap_b) < jnp.sum(~ok)
-        qb, b2 = q[rows], best[rows]
-        for _ in range(max(1, hops - 1)):
-            b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2, beyond)
-        idx, sq = _scatter(best, rows, b2, live), _scatter(d2, rows, e2, live)
+        qb, b2, e2, ok2 = q[rows], best[rows], d2[rows], ok[rows]
+        if g.ids.shape[1] > g.near.shape[1]:  # longer lists than tier 1's: a larger radius
+            for _ in range(max(1, hops - 1)):
+                b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2, beyond)
+        idx, dist = _scatter(best, rows, b2, live), jnp.sqrt(_scatter(d2, rows, e2, live))
         bad = live & ~ok2
-
-        def exact_few(size):
-            def run(_):
-                sub = jnp.nonzero(bad, size=size, fill_value=0)[0]
-                r3, live3 = rows[sub], jnp.arange(size) < jnp.sum(bad)
-                i3, d3 = _brute(g, q[r3])
-                return _scatter(idx, r3, i3, live3), _scatter(jnp.sqrt(sq), r3, d3, live3)
-            return run
-
-        # the brute tier in the smallest buffer that holds its rows: its cost is the buffer's,
-        # and usually only a few rows need it
-        sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
-        n_bad = jnp.sum(bad)
-        branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
-        for i, size in reversed(list(enumerate(sizes))):
-            branch = jnp.where((n_bad > 0) & (n_bad <= size), i + 1, branch)
-        return lax.switch(branch, [lambda _: (idx, jnp.sqrt(sq))]
-                          + [exact_few(size) for size in sizes] + [everything], None)
+        if box is not None:
+            idx, dist, bad = _box_tier(box, q, rows, jnp.sqrt(e2), idx, dist, bad)
+        return _brute_tier(g, q, rows, idx, dist, bad, everything)
 
     n_bad = jnp.sum(~ok)
     return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2)),
                       (lambda _: (best, jnp.sqrt(d2)), tier2, everything), None)
+
+
+def _smallest_buffer(n_bad, sizes):
+    """``lax.switch`` branch for ``n_bad`` rows: 0 when none, ``i + 1`` for the smallest of
+    ``sizes`` (ascending) that holds them, ``len(sizes) + 1`` when none does."""
+    branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
+    for i, size in reversed(list(enumerate(sizes))):
+        branch = jnp.where((n_bad > 0) & (n_bad <= size), i + 1, branch)
+    return branch
+
+
+def _box_tier(box, q, rows, bound, idx, dist, bad):
+    """Tier 3: the ``bad`` rows of the tier-2 buffer (``rows`` of the queries, their best
+    distances so far ``bound``), compacted into the smallest buffer that holds them, through
+    the single-box search ``box``. Returns ``(idx, dist, bad)`` with the rows it certified
+    filled in and cleared from ``bad``."""
+    cap = bad.shape[0]
+    sizes = sorted({min(b, cap) for b in _BOX_SIZES})
+
+    def run(size):
+        def go(_):
+            sub = jnp.nonzero(bad, size=size, fill_value=0)[0]
+            live = jnp.arange(size) < jnp.sum(bad)
+            i3, d3, ok3 = box(q[rows[sub]], bound[sub])
+            hit = live & ok3
+            return (_scatter(idx, rows[sub], i3, hit), _scatter(dist, rows[sub], d3, hit),
+                    bad & ~_scatter(jnp.zeros_like(bad), sub, hit, hit))
+        return go
+
+    return lax.switch(_smallest_buffer(jnp.sum(bad), sizes),
+                      [lambda _: (idx, dist, bad)] + [run(s) for s in sizes]
+                      + [lambda _: (idx, dist, bad)], None)
+
+
+def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, everything):
+    """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
+    in the smallest buffer that holds them (its cost is the buffer's; usually only a few rows
+    need it), else ``everything`` (the exact search for every query)."""
+    cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
+
+    def run(size):
+        def go(_):
+            sub = jnp.nonzero(bad, size=size, fill_value=0)[0]
+            r3, live3 = rows[sub], jnp.arange(size) < jnp.sum(bad)
+            i3, d3 = _brute(g, q[r3])
+            return _scatter(idx, r3, i3, live3), _scatter(dist, r3, d3, live3)
+        return go
+
+    sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
+    return lax.switch(_smallest_buffer(jnp.sum(bad), sizes),
+                      [lambda _: (idx, dist)] + [run(s) for s in sizes] + [everything], None)
 
 
 def first_nearest(search, q):

@@ -30,17 +30,17 @@ __all__ = ["QualityConfig", "resolve_quality"]
 _FULL_N_POINTS = None
 _FULL_JAC_ROW_CHUNK = 32768
 _FULL_SDF_CHUNK = 2048
-_FULL_KNN = 30
+_FULL_KNN = 16
 _FULL_MAX_ITERS = 50
 _FULL_REFINE_ITERS = 30
 
 # named presets: (n_points, jac_row_chunk, sdf_chunk_size, knn, max_iters, refine_iters)
 _PRESETS = {
-    "balanced": (20000, 16384, 1024, 20, 40, 15),
-    "low": (5000, 8192, 512, 12, 25, 8),
+    "balanced": (20000, 16384, 1024, 12, 40, 15),
+    "low": (5000, 8192, 512, 10, 25, 8),
 }
 # float policy: q = 0 gets these, q = 1 is full; n_points scales the source size
-_LOW_KNN, _LOW_MAX_ITERS, _LOW_REFINE_ITERS = 12, 25, 8
+_LOW_KNN, _LOW_MAX_ITERS, _LOW_REFINE_ITERS = 10, 25, 8
 _MIN_N_POINTS = 1000
 _SCALE_BASE_N_POINTS = 100_000  # stands in for the source size when it is not known
 

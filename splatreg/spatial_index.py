@@ -28,14 +28,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg import _grid
-from splatreg._knn import knn_ids
+from splatreg._knn import block_knn, knn_ids
 from splatreg.core.types import Gaussians, validate_points
 
-__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest"]
+__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest", "nearest_within"]
 
 _GRID_KEYS = ("sx", "sy", "sz", "perm", "start", "leaf_lo", "leaf_hi", "origin",
               "order_shift")
 _RADIUS_CHUNK = 4096  # queries per step of the looped :meth:`SpatialIndex.radius`
+_BOX_CELLS = 4  # nearest_within: cells a side of a query's box, at most
+_BOX_SLOTS = 256  # ... and anchors distance-tested in it, at most
 
 
 @partial(jax.jit, static_argnames=("n_sb",))
@@ -370,6 +372,29 @@ def nearest(index: SpatialIndex, queries):
     """
     idx, dist = knn_query(index, queries, 1)
     return idx[:, 0], dist[:, 0]
+
+
+def nearest_within(index: SpatialIndex, queries, bound):
+    """Nearest anchor of each query among the anchors of the cell box around it grown by
+    ``bound (Q,)``: ``(idx int32 (Q,), dist (Q,), ok bool (Q,))``.
+
+    A bounded, single-box version of :func:`nearest` for a few queries whose nearest distance
+    is already bounded (by the distance to some anchor): a row is ``ok`` (certified, its
+    distance equal to :func:`nearest`'s) when its box, at most 4 cells a side, holds at most
+    256 anchors and its best one lies closer than the box's walls. Rows that are not ``ok``
+    carry no answer. No loop, no sort: its cost is the 256 slots per query. Pure, jit-able.
+    """
+    if not isinstance(index, SpatialIndex):
+        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
+    q = _check_queries(queries, False)
+    dt = jnp.result_type(q.dtype, index.points.dtype)
+    q = q.astype(dt)
+    # grown by 1/64 cell, far above the walls' rounding allowance: an anchor at exactly
+    # ``bound`` still certifies
+    u = jnp.asarray(bound, dt) + index._grid()["cell"].astype(dt) / 64
+    ids, d2, ok = block_knn(index._grid(), q[:, None, :], u[:, None], _BOX_CELLS, _BOX_SLOTS, 1,
+                            index._n_sb)
+    return ids[:, 0, 0], jnp.sqrt(d2[:, 0, 0]), ok[:, 0] & jnp.isfinite(d2[:, 0, 0])
 
 
 # --------------------------------------------------------------------------- radius helpers

@@ -166,7 +166,7 @@ def test_host_self_knn_is_exact(backend, monkeypatch):
     d, i = host_self_knn(p, 12)
     full = np.linalg.norm(p[:, None].astype(np.float64) - p[None].astype(np.float64), axis=-1)
     want = np.sort(full, axis=1)[:, :12]
-    assert i.dtype == np.int64 and i.shape == (500, 12) and d.shape == (500, 12)
+    assert i.dtype == np.int32 and i.shape == (500, 12) and d.shape == (500, 12)
     np.testing.assert_allclose(d, want, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.take_along_axis(full, i, 1), want, rtol=1e-6, atol=1e-7)
     assert (i[:, 0] == np.arange(500)).all()

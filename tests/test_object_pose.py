@@ -155,12 +155,18 @@ def test_occluded_ambiguous_view_is_flagged_and_clear_views_are_not(model):
     occl = estimate_object_pose(model, arm, init=near, residuals=_icp())
     assert not full.ambiguous and full.info["ambiguity"]["confidence"] > 0.3
     assert occl.ambiguous, occl.info["ambiguity"]
-    # a body of revolution is ambiguous even in full view, yet ADD-S stays small
+    # a body of revolution is ambiguous even in full view, yet ADD-S stays small. Where it
+    # slides about its axis is noise-driven, so four draws: over 8 poses x 1 draw the default
+    # (16-NN) normals gave 0.17-1.23 mm (mean 0.54), 30-NN normals 0.19-2.30 mm (mean 0.86)
     sym = _scaled(symmetric_object(N, seed=0, colored=False))
-    obs = transform_gaussians(add_noise(_scaled(symmetric_object(N, seed=3, colored=False)),
-                                        0.0005, seed=3), T)
-    est = estimate_object_pose(sym, obs, init=near, residuals=_icp())
-    assert est.ambiguous and adds_metric(sym, est.T_SO, T) < 0.002
+    adds = []
+    for s in (3, 4, 5, 6):
+        obs = transform_gaussians(add_noise(_scaled(symmetric_object(N, seed=s, colored=False)),
+                                            0.0005, seed=s), T)
+        est = estimate_object_pose(sym, obs, init=near, residuals=_icp())
+        assert est.ambiguous
+        adds.append(adds_metric(sym, est.T_SO, T))
+    assert np.mean(adds) < 0.0015 and max(adds) < 0.003, adds  # the object is 0.2 m across
 
 
 def test_view_ambiguity_reports_scores(model):

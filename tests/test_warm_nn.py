@@ -13,10 +13,12 @@ from splatreg.synthetic import make_pair
 
 
 def _brute(points, mask, q):
-    p = np.asarray(points, np.float64)
-    d = np.linalg.norm(np.asarray(q, np.float64)[:, None] - p[None], axis=-1)
-    d[:, ~np.asarray(mask)] = np.inf
-    return d.min(1)
+    """Exact nearest distance of each query to the valid anchors, in float64 (scipy's k-d
+    tree: the same answer as a full scan, without a (Q, M) matrix)."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, np.float64)[np.asarray(mask)]
+    return cKDTree(p).query(np.asarray(q, np.float64))[0]
 
 
 def _setup(n=3000, dtype=jnp.float32, mask_every=None, seed=0):
@@ -265,3 +267,75 @@ def test_spatial_order_host_sort_equals_the_traced_sort():
     tp, mask, index, g, sp, T = _setup(mask_every=5)
     np.testing.assert_array_equal(np.asarray(spatial_order(tp, mask)),
                                   np.asarray(jax.jit(spatial_order)(tp, mask)))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_nearest_within_certified_rows_are_exact(dtype):
+    """The single-box search behind the box tier: a certified row is the exact nearest anchor
+    (same distance expression as the index), whatever its bound; with a bound above the true
+    distance near the surface almost every row certifies; far-off queries and bounds wider
+    than the box do not (never a wrong answer)."""
+    from splatreg.spatial_index import nearest_within
+
+    tp, mask, index, g, sp, T = _setup(mask_every=5, dtype=dtype)
+    q = lie.act(T, sp)
+    ref_i, ref_d = nearest(index, q)
+    rng = np.random.default_rng(2)
+    for scale in (1.5, rng.uniform(0.2, 3.0, q.shape[0])):
+        bound = ref_d * jnp.asarray(scale, dtype)
+        idx, dist, ok = jax.jit(lambda a, b: nearest_within(index, a, b))(q, bound)
+        ok = np.asarray(ok)
+        np.testing.assert_array_equal(np.asarray(dist)[ok], np.asarray(ref_d)[ok])
+        _check(tp, mask, q[ok], np.asarray(idx)[ok], np.asarray(dist)[ok])
+    assert ok.mean() > 0.5  # random bounds: the ones >= the true distance mostly certify
+    idx, dist, ok = nearest_within(index, q, ref_d * 1.5)
+    assert float(jnp.mean(ok)) > 0.99
+    far = q[:4] * 4.0  # far off the anchors: the box (<= 4 cells) cannot reach them
+    _, _, ok_far = nearest_within(index, far, nearest(index, far)[1])
+    assert not np.asarray(ok_far).any()
+
+
+@pytest.fixture(scope="module")
+def box_case():
+    """A 12k-anchor target with 16-anchor lists (no tier 2) and the warm search with the box
+    tier, compiled once for every buffer size's case."""
+    from splatreg.spatial_index import nearest_within
+
+    target, _, _ = make_pair("asymmetric", 12000, rotation_deg=10.0, noise=0.002, seed=3)
+    tp, mask = jnp.asarray(target.means), jnp.ones(12000, bool)
+    index = build_index(tp, mask=mask)
+    g = wn.hop_graph(tp, mask, *anchor_knn(tp, mask, 16))
+
+    @jax.jit
+    def search(index, g, q, prev):
+        return wn.warm_nearest(_search(index), g, q, prev,
+                               box=lambda a, u: nearest_within(index, a, u))
+
+    return tp, mask, index, g, search
+
+
+@pytest.mark.parametrize("n_bad", [20, 150, 400, 700])
+def test_every_box_buffer_size_is_exact(box_case, n_bad):
+    """Tier 3 (the box search) in each of its buffers (64, 256, 512 or the tier-2 buffer's
+    rows), with 16-anchor lists (no tier 2): rows started a few anchors away fail tier 1 and
+    are answered by the box search, exactly; far rows among them go on to the brute force."""
+    from splatreg.spatial_index import nearest_within
+
+    tp, mask, index, g, search = box_case
+    rng = np.random.default_rng(n_bad)
+    # queries a fifth of a spacing off the anchors: tier 1 certifies them from their nearest
+    q = tp + jnp.asarray(rng.normal(scale=0.2 * float(index.spacing), size=tp.shape), tp.dtype)
+    prev, _ = nearest(index, q)
+    rows = rng.choice(q.shape[0], 4 * n_bad, replace=False)
+    start = prev.at[rows].set(g.ids[g.ids[prev[rows], 15], 15])  # two list-ends away
+    _, _, ok = wn._hop(g, g.near, g.r_near, q, start)
+    bad = np.intersect1d(np.flatnonzero(~np.asarray(ok)), rows)[:n_bad]
+    start = prev.at[bad].set(start[bad])
+    q = q.at[bad[:2]].multiply(4.0)  # two of them far off: past the box, to the brute force
+    _, d2, ok = wn._hop(g, g.near, g.r_near, q, start)
+    assert n_bad - 2 <= int(jnp.sum(~ok)) <= n_bad + 20 <= q.shape[0] // wn._CAP_B
+    # the box search certifies the near ones from their tier-1 bound
+    assert float(jnp.mean(nearest_within(index, q[bad[2:]], jnp.sqrt(d2[bad[2:]]))[2])) > 0.95
+    idx, dist = search(index, g, q, start)
+    _check(tp, mask, q, idx, dist)
+    np.testing.assert_array_equal(np.asarray(dist), np.asarray(nearest(index, q)[1]))

@@ -92,7 +92,7 @@ def _as_int(x, name: str) -> int:
 
 def host_tree(points):
     """A host k-d tree over ``points``: ``query(queries, k, squared=False) -> (dist (Q, k),
-    idx int64 (Q, k))``, exact, nearest first (``squared``: squared distances).
+    idx int32 (Q, k))``, exact, nearest first (``squared``: squared distances).
 
     ``pykdtree`` (an OpenMP k-d tree, ~1.3x faster here) when it is installed, searching
     float32 points in float32 (another ~1.15x; distances then float32, as the device kernels
@@ -123,14 +123,17 @@ def host_tree(points):
     def query(queries, k: int, squared: bool = False):
         n = np.shape(queries)[0]
         d, i = search(queries, int(k), squared)
-        return np.reshape(d, (n, -1)), np.reshape(i, (n, -1)).astype(np.int64)
+        i = np.reshape(i, (n, -1))
+        # pykdtree's uint32 row ids (rows < 2^31) are int32 ones: no copy
+        return np.reshape(d, (n, -1)), (i.view(np.int32) if i.dtype == np.uint32
+                                        else i.astype(np.int32))
 
     return query
 
 
 def host_self_knn(points, k: int):
     """Exact k-NN of every row of ``points`` among the rows, on the host:
-    ``(dist (M, k), idx int64 (M, k))``, nearest first (each row lists itself first unless it
+    ``(dist (M, k), idx int32 (M, k))``, nearest first (each row lists itself first unless it
     has exact duplicates). ``k`` must be ``<= M``. Through :func:`host_tree` (pykdtree when
     installed, else scipy's cKDTree; float32 points searched in float32 by pykdtree)."""
     p = np.asarray(points)

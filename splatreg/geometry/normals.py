@@ -177,7 +177,7 @@ def _neighbours(pts, k: int, index) -> np.ndarray:
         return np.asarray(idx, np.int64)
     from splatreg.geometry._search import host_self_knn
 
-    return host_self_knn(pts, k)[1]
+    return host_self_knn(pts, k)[1].astype(np.int64)
 
 
 def _propagated_signs(p: np.ndarray, n: np.ndarray, idx: np.ndarray) -> np.ndarray:

@@ -437,11 +437,11 @@ def anchor_knn(points, mask, k: int):
     dt = np.dtype(jnp.asarray(points).dtype)
     if valid.size == n:
         d, i = host_self_knn(pts, kk)
-        return jnp.asarray(i.astype(np.int32)), d.astype(dt, copy=False)
+        return jnp.asarray(i), d.astype(dt, copy=False)
     kv = min(kk, valid.size)
     prefix = bool(m[:valid.size].all())  # the bucket padding: valid rows first
     d_v, i_v = host_self_knn(pts[:valid.size] if prefix else pts[valid], kv)
-    i_v = i_v.astype(np.int32) if prefix else valid[i_v].astype(np.int32)
+    i_v = i_v if prefix else valid[i_v].astype(np.int32)
     if kv < kk:  # fewer valid rows than columns: a padded row at distance inf
         i_v = np.concatenate([i_v, np.full((valid.size, kk - kv), np.flatnonzero(~m)[0],
                                            np.int32)], axis=1)
@@ -612,15 +612,27 @@ def hop_work(target, target_mask, points, mask, knn: int, index=None):
     return hop, ids
 
 
-def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None):
+def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None):
     """Nearest target anchor of each ``T``-moved source row: exact ``search`` when ``prev`` is
-    ``None``, else :func:`splatreg._warm_nn.warm_nearest` from ``prev`` over ``hop``."""
+    ``None``, else :func:`splatreg._warm_nn.warm_nearest` from ``prev`` over ``hop`` (``box``:
+    its box tier, :func:`splatreg.spatial_index.nearest_within` over the same index)."""
     from splatreg._warm_nn import first_nearest, warm_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
     if prev is None:
         return first_nearest(search, q)
-    return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond)
+    return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond, box=box)
+
+
+def box_search(index):
+    """The box tier of :func:`warm_match` over ``index``
+    (:func:`splatreg.spatial_index.nearest_within`), or ``None`` when ``index`` is another
+    search structure (the batch path's tiles)."""
+    from splatreg.spatial_index import SpatialIndex, nearest_within
+
+    if not isinstance(index, SpatialIndex):
+        return None
+    return lambda q, bound: nearest_within(index, q, bound)
 
 
 def greedy_match(T, source_points, hop, prev, hops: int = 4):
