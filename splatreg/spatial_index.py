@@ -31,7 +31,8 @@ from splatreg import _grid
 from splatreg._knn import block_knn, knn_ids
 from splatreg.core.types import Gaussians, validate_points
 
-__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest", "nearest_within"]
+__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest", "nearest_within",
+           "cell_anchor"]
 
 _GRID_KEYS = ("sx", "sy", "sz", "perm", "start", "leaf_lo", "leaf_hi", "origin",
               "order_shift")
@@ -395,6 +396,31 @@ def nearest_within(index: SpatialIndex, queries, bound):
     ids, d2, ok = block_knn(index._grid(), q[:, None, :], u[:, None], _BOX_CELLS, _BOX_SLOTS, 1,
                             index._n_sb)
     return ids[:, 0, 0], jnp.sqrt(d2[:, 0, 0]), ok[:, 0] & jnp.isfinite(d2[:, 0, 0])
+
+
+def cell_anchor(index: SpatialIndex, queries):
+    """A start anchor for each query ``(Q, 3)``: of the first anchors (bucket order) of the
+    grid buckets of the 2 x 2 x 2 cells around the query's nearest cell corner, the nearest to
+    the query (a hash bucket may also hold a far cell's anchors); ``-1`` when all eight are
+    empty. A start for a certified search (:func:`splatreg._warm_nn.warm_nearest`), not an
+    answer. Eight lookups per query; pure, jit-able."""
+    if not isinstance(index, SpatialIndex):
+        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
+    q = _check_queries(queries, False)
+    g = index._grid()
+    dt = jnp.result_type(q.dtype, index.points.dtype)
+    q = q.astype(dt)
+    cell = g["cell"].astype(dt)
+    a = _grid.cell_coords(q - cell / 2, g["origin"].astype(dt), 1 / cell)
+    best, best_d2 = jnp.full(q.shape[:1], -1, jnp.int32), jnp.full(q.shape[:1], jnp.inf, dt)
+    for off in [(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)]:
+        b = _grid.bucket_ids(a + jnp.asarray(off, jnp.int32), index._n_sb)
+        s, e = g["start"][b], g["start"][b + 1]
+        d2 = ((g["sx"][s].astype(dt) - q[:, 0]) ** 2 + (g["sy"][s].astype(dt) - q[:, 1]) ** 2
+              + (g["sz"][s].astype(dt) - q[:, 2]) ** 2)
+        take = (e > s) & (d2 < best_d2)
+        best, best_d2 = jnp.where(take, g["perm"][s], best), jnp.where(take, d2, best_d2)
+    return best
 
 
 # --------------------------------------------------------------------------- radius helpers

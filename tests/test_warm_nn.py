@@ -339,3 +339,37 @@ def test_every_box_buffer_size_is_exact(box_case, n_bad):
     idx, dist = search(index, g, q, start)
     _check(tp, mask, q, idx, dist)
     np.testing.assert_array_equal(np.asarray(dist), np.asarray(nearest(index, q)[1]))
+
+
+def test_cell_anchor_starts_near_the_query_and_never_at_padding():
+    """The first search's starts: a valid anchor a cell or so from a query near the surface
+    (the nearest of eight bucket heads, so hash collisions with far cells lose); ``-1`` where
+    the eight buckets around the query are empty."""
+    from splatreg.spatial_index import cell_anchor
+
+    tp, mask, index, g, sp, T = _setup(mask_every=4)
+    q = lie.act(T, sp)
+    start = np.asarray(jax.jit(lambda a: cell_anchor(index, a))(q))
+    assert (start >= 0).all() and np.asarray(mask)[start].all()
+    gap = np.linalg.norm(np.asarray(tp)[start] - np.asarray(q), axis=1)
+    assert np.quantile(gap, 0.99) < 2 * float(index.cell)
+    # nothing around: no start, or the head of a far cell hashed to the same bucket
+    far = np.asarray(cell_anchor(index, q[:64] + 100.0))
+    assert (far == -1).any() and np.asarray(mask)[far[far >= 0]].all()
+
+
+@pytest.mark.parametrize("where", ["near", "far"])
+def test_first_search_from_cell_starts_is_exact(where):
+    """``warm_match`` without a previous answer (the first evaluation of a solve without a
+    coarse stage) starts from ``cell_anchor`` and certifies: the exact search's distances, near
+    the surface (most rows certify) and far from it (the buffers overflow into the search)."""
+    from splatreg.residuals.base import index_tiers
+
+    tp, mask, index, g, sp, T = _setup(mask_every=7)
+    if where == "far":
+        T = T.at[:3, 3].add(0.5)
+    idx, dist = jax.jit(lambda t, p: warm_match(_search(index), t, p, g, None, 1,
+                                                **index_tiers(index)))(T, sp)
+    q = lie.act(T, sp)
+    np.testing.assert_array_equal(np.asarray(dist), np.asarray(nearest(index, q)[1]))
+    _check(tp, mask, q, idx, dist)

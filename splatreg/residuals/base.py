@@ -612,27 +612,37 @@ def hop_work(target, target_mask, points, mask, knn: int, index=None):
     return hop, ids
 
 
-def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None):
-    """Nearest target anchor of each ``T``-moved source row: exact ``search`` when ``prev`` is
-    ``None``, else :func:`splatreg._warm_nn.warm_nearest` from ``prev`` over ``hop`` (``box``:
-    its box tier, :func:`splatreg.spatial_index.nearest_within` over the same index)."""
+def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None,
+               entry=None):
+    """Nearest target anchor of each ``T``-moved source row: :func:`splatreg._warm_nn.warm_nearest`
+    from ``prev`` over ``hop`` (``box``: its box tier, :func:`splatreg.spatial_index.nearest_within`
+    over the same index). ``prev`` ``None`` (a first search): from ``entry(q)`` starts
+    (:func:`splatreg.spatial_index.cell_anchor`: near the surface most rows then certify in a
+    few hops, far from it the buffers overflow into ``search``), else the exact ``search``."""
     from splatreg._warm_nn import first_nearest, warm_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
     if prev is None:
-        return first_nearest(search, q)
+        if entry is None:
+            return first_nearest(search, q)
+        prev, hops = entry(q), max(hops, _ENTRY_HOPS)
     return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond, box=box)
 
 
-def box_search(index):
-    """The box tier of :func:`warm_match` over ``index``
-    (:func:`splatreg.spatial_index.nearest_within`), or ``None`` when ``index`` is another
-    search structure (the batch path's tiles)."""
-    from splatreg.spatial_index import SpatialIndex, nearest_within
+_ENTRY_HOPS = 2  # tier-1 hops, at least, from cell_anchor starts (about a cell from the row)
+
+
+def index_tiers(index) -> dict:
+    """The keyword arguments of :func:`warm_match` that read ``index`` directly: the box tier
+    (:func:`splatreg.spatial_index.nearest_within`) and the first search's starts
+    (:func:`splatreg.spatial_index.cell_anchor`); none for another search structure (the batch
+    path's tiles)."""
+    from splatreg.spatial_index import SpatialIndex, cell_anchor, nearest_within
 
     if not isinstance(index, SpatialIndex):
-        return None
-    return lambda q, bound: nearest_within(index, q, bound)
+        return {}
+    return dict(box=lambda q, bound: nearest_within(index, q, bound),
+                entry=lambda q: cell_anchor(index, q))
 
 
 def greedy_match(T, source_points, hop, prev, hops: int = 4):

@@ -34,7 +34,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.residuals.base import (
-    PreparedResidual, Rows, anchor_normals, box_search, dof_of, greedy_match, hop_work, map_rows,
+    PreparedResidual, Rows, anchor_normals, dof_of, greedy_match, hop_work, index_tiers, map_rows,
     mask_of, plane_jacobian, opt_float, opt_int, point_jacobian, points_of, sample_rows,
     source_work, target_index, target_work, warm_match,
 )
@@ -176,7 +176,7 @@ class ICP(PreparedResidual):
 
     def match(self, T, state: ICPState, prev, hops: int = 1, beyond=None):
         return warm_match(lambda q: self._search(state.index, q), T, state.source_points,
-                          state.hop, prev, hops, beyond, box=box_search(state.index))
+                          state.hop, prev, hops, beyond, **index_tiers(state.index))
 
     def approx_match(self, T, state: ICPState, prev, hops: int = 4):
         return greedy_match(T, state.source_points, state.hop, prev, hops)

@@ -29,7 +29,7 @@ from splatreg.core.types import Gaussians
 from splatreg.geometry.gaussian_sdf import _finalize, _trunc_block, sdf_field, sdf_field_trunc
 from splatreg.geometry.gaussian_sdf import _prepare as _sdf_inputs
 from splatreg.residuals.base import (
-    PreparedResidual, Rows, anchor_normals, box_search, dof_of, greedy_match, hop_work, map_rows,
+    PreparedResidual, Rows, anchor_normals, dof_of, greedy_match, hop_work, index_tiers, map_rows,
     mask_of, opt_float, opt_int, plane_jacobian, points_of, sample_rows, source_work,
     target_index, target_work, warm_match,
 )
@@ -228,7 +228,7 @@ class SDF(PreparedResidual):
 
     def match(self, T, state: SDFState, prev, hops: int = 1, beyond=None):
         return warm_match(lambda q: nearest(state.index, q), T, state.source_points, state.hop,
-                          prev, hops, beyond, box=box_search(state.index))
+                          prev, hops, beyond, **index_tiers(state.index))
 
     def approx_match(self, T, state: SDFState, prev, hops: int = 4):
         return greedy_match(T, state.source_points, state.hop, prev, hops)
