@@ -77,6 +77,7 @@ STOP_REASONS = ("running", "converged_step", "converged_cost", "converged_gradie
                 "nonfinite", "stalled")
 CONVERGED_REASONS = frozenset({"converged_step", "converged_cost", "converged_gradient"})
 _REJECTED_XTOL_MULT = 100.0  # a rejected step this small (x xtol) also ends the solve
+_XTOL = 1e-6  # default step tolerance (scaled), at least 100 eps of the dtype
 
 
 class LMParams(NamedTuple):
@@ -91,17 +92,21 @@ class LMParams(NamedTuple):
     lambda_max: Any
 
 
-def lm_params(dtype=jnp.float32, *, xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4,
+def lm_params(dtype=jnp.float32, *, xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=1e-4,
               lambda_factor=10.0, lambda_min=1e-12, lambda_max=1e12) -> LMParams:
     """Build :class:`LMParams` in ``dtype``. ``xtol`` is floored at ``10 * eps`` and ``ftol`` at
-    ``2 * eps`` of the dtype (a float32 solve cannot resolve finer steps or relative decreases)."""
+    ``2 * eps`` of the dtype (a float32 solve cannot resolve finer steps or relative decreases).
+    ``xtol=None``: ``max(1e-6, 100 eps)``, i.e. ``1e-6`` in float64 and ``1.2e-5`` in float32,
+    where a step that small moves the cost by far less than its rounding, so the cost test
+    cannot even tell whether it helped (it only adds a confirming iteration)."""
+    eps = float(jnp.finfo(dtype).eps)
+    xtol = max(_XTOL, 100 * eps) if xtol is None else xtol
     for name, v in (("xtol", xtol), ("ftol", ftol), ("gtol", gtol), ("lambda_init", lambda_init),
                     ("lambda_min", lambda_min), ("lambda_max", lambda_max)):
         if not isinstance(v, jax.core.Tracer) and not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
     if not isinstance(lambda_factor, jax.core.Tracer) and not lambda_factor > 1:
         raise ValueError(f"lambda_factor: expected > 1, got {lambda_factor!r}")
-    eps = float(jnp.finfo(dtype).eps)
     a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     return LMParams(a(jnp.maximum(xtol, 10 * eps)), a(jnp.maximum(ftol, 2 * eps)), a(gtol),
                     a(lambda_init), a(lambda_factor), a(lambda_min), a(lambda_max))
@@ -393,7 +398,7 @@ def prepare_run(residuals, target, source, T0, *, transform, max_iters, quality,
 
 def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,
            quality="full", solver: Solver | None = None, target_mask=None, source_mask=None,
-           xtol=1e-6, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None):
+           xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None):
     """Register ``source`` onto ``target`` with the builtin LM; returns ``(T, info)``.
 
     Args:
@@ -405,7 +410,8 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         quality: anything :func:`splatreg.quality.resolve_quality` accepts.
         solver: step solver (default :class:`~splatreg.solvers.base.DenseSolver`).
         target_mask, source_mask: optional ``(N,)`` bool validity masks (padding False).
-        xtol, ftol, gtol, lambda_init: convergence tolerances and initial damping (traced).
+        xtol, ftol, gtol, lambda_init: convergence tolerances and initial damping (traced;
+            ``xtol=None``: :func:`lm_params`' dtype-aware default).
         coarse: ``None`` / ``1`` (one stage), a stride ``>= 2`` (first solve on every
             ``coarse``-th source row, :func:`lm_solve_coarse_to_fine`, then on all of them) or
             ``"auto"`` (:func:`auto_coarse_stride`; what ``register`` uses from a cold start).
