@@ -13,7 +13,9 @@ of queries and anchors. Among anchors at exactly equal distance the returned ord
 the anchor index; distances always match brute force.
 
 JAX-native entry points (pure, jit/vmap-able, index passed as an argument):
-:func:`knn_query` and :func:`nearest`. The methods of :class:`SpatialIndex` are the documented
+:func:`knn_query` and :func:`nearest`; for a certified warm search (:mod:`splatreg._warm_nn`),
+:func:`nearest_within` (one bounded box per query, with a flag saying whether its answer is
+certified) and :func:`cell_anchor` (a start anchor per query). The methods of :class:`SpatialIndex` are the documented
 host-side API: they validate inputs and raise :class:`ValueError` naming the problem, and return
 ``jax.Array`` results (indices int32).
 """
