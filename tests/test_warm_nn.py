@@ -279,20 +279,19 @@ def test_nearest_within_certified_rows_are_exact(dtype):
 
     tp, mask, index, g, sp, T = _setup(mask_every=5, dtype=dtype)
     q = lie.act(T, sp)
+    q = q.at[:4].multiply(4.0)  # far off the anchors: the box (<= 4 cells) cannot reach them
     ref_i, ref_d = nearest(index, q)
+    within = jax.jit(lambda a, b: nearest_within(index, a, b))  # one program for every call
     rng = np.random.default_rng(2)
     for scale in (1.5, rng.uniform(0.2, 3.0, q.shape[0])):
-        bound = ref_d * jnp.asarray(scale, dtype)
-        idx, dist, ok = jax.jit(lambda a, b: nearest_within(index, a, b))(q, bound)
+        idx, dist, ok = within(q, ref_d * jnp.asarray(scale, dtype))
         ok = np.asarray(ok)
         np.testing.assert_array_equal(np.asarray(dist)[ok], np.asarray(ref_d)[ok])
         _check(tp, mask, q[ok], np.asarray(idx)[ok], np.asarray(dist)[ok])
+        assert not ok[:4].any()
+        if np.ndim(scale) == 0:  # a bound above the true distance: almost every row certifies
+            assert ok[4:].mean() > 0.99
     assert ok.mean() > 0.5  # random bounds: the ones >= the true distance mostly certify
-    idx, dist, ok = nearest_within(index, q, ref_d * 1.5)
-    assert float(jnp.mean(ok)) > 0.99
-    far = q[:4] * 4.0  # far off the anchors: the box (<= 4 cells) cannot reach them
-    _, _, ok_far = nearest_within(index, far, nearest(index, far)[1])
-    assert not np.asarray(ok_far).any()
 
 
 @pytest.fixture(scope="module")
@@ -311,7 +310,7 @@ def box_case():
         return wn.warm_nearest(_search(index), g, q, prev,
                                box=lambda a, u: nearest_within(index, a, u))
 
-    return tp, mask, index, g, search
+    return tp, mask, index, g, search, jax.jit(nearest_within)
 
 
 @pytest.mark.parametrize("n_bad", [20, 150, 400, 700])
@@ -319,9 +318,7 @@ def test_every_box_buffer_size_is_exact(box_case, n_bad):
     """Tier 3 (the box search) in each of its buffers (64, 256, 512 or the tier-2 buffer's
     rows), with 16-anchor lists (no tier 2): rows started a few anchors away fail tier 1 and
     are answered by the box search, exactly; far rows among them go on to the brute force."""
-    from splatreg.spatial_index import nearest_within
-
-    tp, mask, index, g, search = box_case
+    tp, mask, index, g, search, within = box_case
     rng = np.random.default_rng(n_bad)
     # queries a fifth of a spacing off the anchors: tier 1 certifies them from their nearest
     q = tp + jnp.asarray(rng.normal(scale=0.2 * float(index.spacing), size=tp.shape), tp.dtype)
@@ -335,7 +332,7 @@ def test_every_box_buffer_size_is_exact(box_case, n_bad):
     _, d2, ok = wn._hop(g, g.near, g.r_near, q, start)
     assert n_bad - 2 <= int(jnp.sum(~ok)) <= n_bad + 20 <= q.shape[0] // wn._CAP_B
     # the box search certifies the near ones from their tier-1 bound
-    assert float(jnp.mean(nearest_within(index, q[bad[2:]], jnp.sqrt(d2[bad[2:]]))[2])) > 0.95
+    assert float(jnp.mean(within(index, q, jnp.sqrt(d2))[2][bad[2:]])) > 0.95
     idx, dist = search(index, g, q, start)
     _check(tp, mask, q, idx, dist)
     np.testing.assert_array_equal(np.asarray(dist), np.asarray(nearest(index, q)[1]))
