@@ -185,13 +185,21 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
                       (lambda _: (best, jnp.sqrt(d2)), tier2, everything), None)
 
 
-def _smallest_buffer(n_bad, sizes):
-    """``lax.switch`` branch for ``n_bad`` rows: 0 when none, ``i + 1`` for the smallest of
-    ``sizes`` (ascending) that holds them, ``len(sizes) + 1`` when none does."""
+def _in_buffers(bad, sizes, run, none, over):
+    """``run(sub, live)`` on the ``bad`` rows compacted into the smallest of ``sizes``
+    (ascending) that holds them (``sub`` their positions, ``live`` the filled slots; the cost
+    is the buffer's), ``none()`` when there are none, ``over()`` when no buffer holds them."""
+    n_bad = jnp.sum(bad)
     branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
     for i, size in reversed(list(enumerate(sizes))):
         branch = jnp.where((n_bad > 0) & (n_bad <= size), i + 1, branch)
-    return branch
+
+    def fill(size):
+        return lambda _: run(jnp.nonzero(bad, size=size, fill_value=0)[0],
+                             jnp.arange(size) < n_bad)
+
+    return lax.switch(branch, [lambda _: none()] + [fill(s) for s in sizes]
+                      + [lambda _: over()], None)
 
 
 def _box_tier(box, q, rows, bound, idx, dist, bad):
@@ -199,41 +207,28 @@ def _box_tier(box, q, rows, bound, idx, dist, bad):
     distances so far ``bound``), compacted into the smallest buffer that holds them, through
     the single-box search ``box``. Returns ``(idx, dist, bad)`` with the rows it certified
     filled in and cleared from ``bad``."""
-    cap = bad.shape[0]
-    sizes = sorted({min(b, cap) for b in _BOX_SIZES})
+    def run(sub, live):
+        i3, d3, ok3 = box(q[rows[sub]], bound[sub])
+        hit = live & ok3
+        return (_scatter(idx, rows[sub], i3, hit), _scatter(dist, rows[sub], d3, hit),
+                bad & ~_scatter(jnp.zeros_like(bad), sub, hit, hit))
 
-    def run(size):
-        def go(_):
-            sub = jnp.nonzero(bad, size=size, fill_value=0)[0]
-            live = jnp.arange(size) < jnp.sum(bad)
-            i3, d3, ok3 = box(q[rows[sub]], bound[sub])
-            hit = live & ok3
-            return (_scatter(idx, rows[sub], i3, hit), _scatter(dist, rows[sub], d3, hit),
-                    bad & ~_scatter(jnp.zeros_like(bad), sub, hit, hit))
-        return go
-
-    return lax.switch(_smallest_buffer(jnp.sum(bad), sizes),
-                      [lambda _: (idx, dist, bad)] + [run(s) for s in sizes]
-                      + [lambda _: (idx, dist, bad)], None)
+    sizes = sorted({min(b, bad.shape[0]) for b in _BOX_SIZES})  # the last holds every row
+    unchanged = lambda: (idx, dist, bad)  # noqa: E731
+    return _in_buffers(bad, sizes, run, unchanged, unchanged)
 
 
 def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, everything):
     """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
-    in the smallest buffer that holds them (its cost is the buffer's; usually only a few rows
-    need it), else ``everything`` (the exact search for every query)."""
+    in the smallest buffer that holds them (usually only a few rows need it), else
+    ``everything`` (the exact search for every query)."""
+    def run(sub, live):
+        i3, d3 = _brute(g, q[rows[sub]])
+        return _scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live)
+
     cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
-
-    def run(size):
-        def go(_):
-            sub = jnp.nonzero(bad, size=size, fill_value=0)[0]
-            r3, live3 = rows[sub], jnp.arange(size) < jnp.sum(bad)
-            i3, d3 = _brute(g, q[r3])
-            return _scatter(idx, r3, i3, live3), _scatter(dist, r3, d3, live3)
-        return go
-
     sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
-    return lax.switch(_smallest_buffer(jnp.sum(bad), sizes),
-                      [lambda _: (idx, dist)] + [run(s) for s in sizes] + [everything], None)
+    return _in_buffers(bad, sizes, run, lambda: (idx, dist), lambda: everything(None))
 
 
 def first_nearest(search, q):

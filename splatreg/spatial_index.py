@@ -15,9 +15,9 @@ the anchor index; distances always match brute force.
 JAX-native entry points (pure, jit/vmap-able, index passed as an argument):
 :func:`knn_query` and :func:`nearest`; for a certified warm search (:mod:`splatreg._warm_nn`),
 :func:`nearest_within` (one bounded box per query, with a flag saying whether its answer is
-certified) and :func:`cell_anchor` (a start anchor per query). The methods of :class:`SpatialIndex` are the documented
-host-side API: they validate inputs and raise :class:`ValueError` naming the problem, and return
-``jax.Array`` results (indices int32).
+certified) and :func:`cell_anchor` (a start anchor per query). The methods of
+:class:`SpatialIndex` are the documented host-side API: they validate inputs and raise
+:class:`ValueError` naming the problem, and return ``jax.Array`` results (indices int32).
 """
 
 from __future__ import annotations
@@ -377,6 +377,14 @@ def nearest(index: SpatialIndex, queries):
     return idx[:, 0], dist[:, 0]
 
 
+def _grid_queries(index, queries):
+    """``(queries in the promoted dtype, grid arrays)`` for the single-pass grid lookups."""
+    if not isinstance(index, SpatialIndex):
+        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
+    q = _check_queries(queries, False)
+    return q.astype(jnp.result_type(q.dtype, index.points.dtype)), index._grid()
+
+
 def nearest_within(index: SpatialIndex, queries, bound):
     """Nearest anchor of each query among the anchors of the cell box around it grown by
     ``bound (Q,)``: ``(idx int32 (Q,), dist (Q,), ok bool (Q,))``.
@@ -387,16 +395,11 @@ def nearest_within(index: SpatialIndex, queries, bound):
     256 anchors and its best one lies closer than the box's walls. Rows that are not ``ok``
     carry no answer. No loop, no sort: its cost is the 256 slots per query. Pure, jit-able.
     """
-    if not isinstance(index, SpatialIndex):
-        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
-    q = _check_queries(queries, False)
-    dt = jnp.result_type(q.dtype, index.points.dtype)
-    q = q.astype(dt)
+    q, g = _grid_queries(index, queries)
     # grown by 1/64 cell, far above the walls' rounding allowance: an anchor at exactly
     # ``bound`` still certifies
-    u = jnp.asarray(bound, dt) + index._grid()["cell"].astype(dt) / 64
-    ids, d2, ok = block_knn(index._grid(), q[:, None, :], u[:, None], _BOX_CELLS, _BOX_SLOTS, 1,
-                            index._n_sb)
+    u = jnp.asarray(bound, q.dtype) + g["cell"].astype(q.dtype) / 64
+    ids, d2, ok = block_knn(g, q[:, None, :], u[:, None], _BOX_CELLS, _BOX_SLOTS, 1, index._n_sb)
     return ids[:, 0, 0], jnp.sqrt(d2[:, 0, 0]), ok[:, 0] & jnp.isfinite(d2[:, 0, 0])
 
 
@@ -406,12 +409,8 @@ def cell_anchor(index: SpatialIndex, queries):
     the query (a hash bucket may also hold a far cell's anchors); ``-1`` when all eight are
     empty. A start for a certified search (:func:`splatreg._warm_nn.warm_nearest`), not an
     answer. Eight lookups per query; pure, jit-able."""
-    if not isinstance(index, SpatialIndex):
-        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
-    q = _check_queries(queries, False)
-    g = index._grid()
-    dt = jnp.result_type(q.dtype, index.points.dtype)
-    q = q.astype(dt)
+    q, g = _grid_queries(index, queries)
+    dt = q.dtype
     cell = g["cell"].astype(dt)
     a = _grid.cell_coords(q - cell / 2, g["origin"].astype(dt), 1 / cell)
     best, best_d2 = jnp.full(q.shape[:1], -1, jnp.int32), jnp.full(q.shape[:1], jnp.inf, dt)
