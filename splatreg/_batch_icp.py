@@ -48,7 +48,7 @@ class TiledICP(ICP):
         return eqx.tree_at(lambda s: (s.index, s.source_points, s.source_mask), st,
                            (tiles, sp, sm))
 
-    def _search(self, index, q):
+    def _search(self, index, q, cap=None):  # exact everywhere: a cap only allows less
         return tn.tiled_nearest(index, q)
 
     reorders_rows = False  # the rows are in kd-tile order already (also spatially coherent)

@@ -317,7 +317,7 @@ def _sort_groups(qs, todo, gq: int, sb: int):
     return ids[jnp.argsort(ext)].reshape(-1)
 
 
-def _leaf_tier(g, qs, k: int, state):
+def _leaf_tier(g, qs, k: int, state, cap=None):
     """Tier 3 (module docstring): rejected rows, ``_LEAF_BATCH`` groups of ``_LEAF_GROUP``
     Hilbert neighbours per loop step, against the leaves, nearest leaf box first.
 
@@ -325,7 +325,8 @@ def _leaf_tier(g, qs, k: int, state):
     nearest the group's query box, and the loop stops once every unscanned leaf of every group
     lies beyond the group's widest k-th distance bound ``u`` (the best found so far, or the
     earlier tiers' bound). Every anchor closer than ``u`` then was scanned: exact. Accepts the
-    rows that found ``k`` anchors."""
+    rows that found ``k`` anchors. ``cap`` (a distance): ``u`` starts at it, so a row with
+    fewer than ``k`` anchors within ``cap`` stops there with other anchors, all beyond it."""
     ids, d2, ok = state
     n, dt = qs.shape[0], qs.dtype
     gq, sb = _LEAF_GROUP, _LEAF_BATCH
@@ -344,6 +345,8 @@ def _leaf_tier(g, qs, k: int, state):
         safe = jnp.minimum(rid, n - 1)
         q = qs[safe]
         prior = jnp.where(use, d2[safe, -1], 0)
+        if cap is not None:
+            prior = jnp.minimum(prior, jnp.asarray(cap, dt) ** 2)
         qlo = jnp.min(jnp.where(use[..., None], q, jnp.inf), 1)
         qhi = jnp.max(jnp.where(use[..., None], q, -jnp.inf), 1)
         lb2 = 0
@@ -430,8 +433,9 @@ def _near_anchors(g, qs, k: int, n_sb: int):
     return jnp.sum(run_len, (-2, -1)) >= k
 
 
-def knn_ids(g: dict, queries, k: int, n_sb: int):
-    """Exact ``k``-NN of ``queries (Q, 3)``.
+def knn_ids(g: dict, queries, k: int, n_sb: int, cap=None):
+    """Exact ``k``-NN of ``queries (Q, 3)`` (with ``cap``: exact for the neighbours within
+    ``cap``; a row's other slots hold anchors beyond it, not necessarily the nearest ones).
 
     Returns ``(ids (Q, k), d2 (Q, k), stats)``: anchor rows, squared distances (ascending), and
     ``stats = [rows retried, rows sent to the leaf tier, rows brute-forced]`` (diagnostics).
@@ -445,7 +449,7 @@ def knn_ids(g: dict, queries, k: int, n_sb: int):
     order_p = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (n - q_n,))])
     qs = queries[order_p]
     ids, d2, ok, tried = _passes(g, qs, _near_anchors(g, qs, k, n_sb), k, p, n_sb)
-    ids, d2, ok1 = _leaf_tier(g, qs, k, (ids, d2, ok))
+    ids, d2, ok1 = _leaf_tier(g, qs, k, (ids, d2, ok), cap)
     ids, d2 = _brute(g, qs, k, (ids, d2, ok1))
     out_ids = jnp.zeros((q_n, k), jnp.int32).at[order].set(ids[:q_n])
     out_d2 = jnp.zeros((q_n, k), d2.dtype).at[order].set(d2[:q_n])

@@ -25,10 +25,14 @@ cells within its best distance so far (a box of at most 4 cells a side and 256 a
 certified by its walls);
 (4) the rest (queries far from every anchor, dense boxes), compacted into 16, 64 or 128 rows
 when they fit, else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor
-(brute force). When a buffer overflows (a first iteration, a large step) every query goes
-through the exact ``search``. So the answer always equals the exact search's (distances are
-computed with the same expression; among exactly tied anchors the returned one may differ), and
-the cost follows how far the queries moved.
+(brute force), or, when more remain, goes through the exact ``search`` on the tier-2 buffer.
+When tier 1 leaves more rows than the tier-2 buffer holds (a first iteration, a large step, or
+a partial overlap's rows off the target surface), those rows alone go through ``search`` in a
+``Q / 4`` or ``Q / 2`` buffer, and past half of them every query does. So the answer always
+equals the exact search's (distances are computed with the same expression; among exactly tied
+anchors the returned one may differ), and the cost follows how far the queries moved. A caller
+that rejects every pair beyond a cap passes it as ``beyond`` and a ``search`` capped there
+(:func:`splatreg.spatial_index.nearest`), which stops at the cap for the rows off the overlap.
 
 :func:`greedy_nearest` is the approximate variant for a coarse stage: tier 1's hops without the
 certificate or any fallback (from a strided-anchor entry when there is no previous answer).
@@ -47,6 +51,7 @@ __all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "g
 
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
+_CAP_S = (4, 2)  # more uncertified rows, up to Q / 4 or Q / 2: the exact search on those only
 _BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
 _BRUTE_SMALL = (16, 64, 128)  # ... in the smallest of these buffers (rows) that holds them
 _BOX_SIZES = (64, 256, 512, 1 << 30)  # box tier buffers (rows; the last: the tier-2 buffer)
@@ -151,7 +156,8 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     (:func:`hop_graph`), ``prev (Q,)`` start anchors (the previous answers; ``-1`` = none),
     ``hops`` tier-1 hops (static). ``beyond`` (a distance, for callers that reject every pair
     farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
-    anchor, also farther than it (certified: every anchor is), instead of its exact one.
+    anchor, also farther than it (certified: every anchor is), instead of its exact one; such
+    a caller may pass a ``search`` capped at ``beyond`` (:func:`splatreg.spatial_index.nearest`).
     ``box(q, bound) -> (idx, dist, ok)`` (optional,
     :func:`splatreg.spatial_index.nearest_within` over the same anchors): the box tier, before
     the brute force. Pure, fixed-shape, jit-able (see the module docstring).
@@ -178,11 +184,21 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
         bad = live & ~ok2
         if box is not None:
             idx, dist, bad = _box_tier(box, q, rows, jnp.sqrt(e2), idx, dist, bad)
-        return _brute_tier(g, q, rows, idx, dist, bad, everything)
+        return _brute_tier(g, q, rows, idx, dist, bad, search)
+
+    def searched(_):  # too many for the list / box tiers: the exact search on those rows only
+        def run(rows, live):
+            i3, d3 = search(q[rows])
+            return (_scatter(best, rows, i3.astype(jnp.int32), live),
+                    _scatter(jnp.sqrt(d2), rows, d3.astype(d2.dtype), live))
+
+        sizes = sorted({max(1, nq // c) for c in _CAP_S})
+        return _in_buffers(~ok, sizes, run, lambda: (best, jnp.sqrt(d2)),
+                           lambda: everything(None))
 
     n_bad = jnp.sum(~ok)
-    return lax.switch(jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2)),
-                      (lambda _: (best, jnp.sqrt(d2)), tier2, everything), None)
+    branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2))
+    return lax.switch(branch, (lambda _: (best, jnp.sqrt(d2)), tier2, searched), None)
 
 
 def _in_buffers(bad, sizes, run, none, over):
@@ -218,17 +234,23 @@ def _box_tier(box, q, rows, bound, idx, dist, bad):
     return _in_buffers(bad, sizes, run, unchanged, unchanged)
 
 
-def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, everything):
+def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, search):
     """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
-    in the smallest buffer that holds them (usually only a few rows need it), else
-    ``everything`` (the exact search for every query)."""
+    in the smallest buffer that holds them (usually only a few rows need it), else through
+    the exact ``search`` on the whole tier-2 buffer (rows of the band just beyond a cap,
+    where no list or box certifies)."""
     def run(sub, live):
         i3, d3 = _brute(g, q[rows[sub]])
         return _scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live)
 
+    def buffer():
+        i3, d3 = search(q[rows])
+        return (_scatter(idx, rows, i3.astype(jnp.int32), bad),
+                _scatter(dist, rows, d3.astype(dist.dtype), bad))
+
     cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
     sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
-    return _in_buffers(bad, sizes, run, lambda: (idx, dist), lambda: everything(None))
+    return _in_buffers(bad, sizes, run, lambda: (idx, dist), buffer)
 
 
 def first_nearest(search, q):

@@ -345,12 +345,12 @@ def build_index(g, cell=None, mask=None) -> SpatialIndex:
 
 
 @partial(jax.jit, static_argnames=("k",))
-def _knn_jit(index: SpatialIndex, queries, k: int):
+def _knn_jit(index: SpatialIndex, queries, k: int, cap=None):
     dt = jnp.result_type(queries.dtype, index.points.dtype)
     q = queries.astype(dt)
     if q.shape[0] == 0:
         return jnp.zeros((0, k), jnp.int32), jnp.zeros((0, k), dt), jnp.zeros((3,), jnp.int32)
-    ids, d2, stats = knn_ids(index._grid(), q, k, index._n_sb)
+    ids, d2, stats = knn_ids(index._grid(), q, k, index._n_sb, cap)
     return ids, jnp.sqrt(d2), stats
 
 
@@ -368,12 +368,17 @@ def knn_query(index: SpatialIndex, queries, k: int):
     return idx, dist
 
 
-def nearest(index: SpatialIndex, queries):
+def nearest(index: SpatialIndex, queries, cap=None):
     """Nearest anchor of each query: ``(idx int32 (Q,), dist (Q,))`` -- :func:`knn_query`, k=1.
 
-    The ICP correspondence hot path (jit / vmap / while_loop-able, exact).
+    The ICP correspondence hot path (jit / vmap / while_loop-able, exact). ``cap`` (a
+    distance, for a caller that rejects every pair beyond it): a query with no anchor within
+    ``cap`` gets some anchor beyond it (its true distance), found without searching farther,
+    which is what makes a partial overlap's far rows cheap.
     """
-    idx, dist = knn_query(index, queries, 1)
+    if not isinstance(index, SpatialIndex):
+        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
+    idx, dist, _ = _knn_jit(index, _check_queries(queries, False), 1, cap)
     return idx[:, 0], dist[:, 0]
 
 

@@ -561,3 +561,27 @@ def test_index_with_measured_spacing_is_exact(clouds):
         index_with_spacing(pts, None, 0.01)
     with pytest.raises(ValueError, match="cell"):
         index_with_spacing(pts, -1.0, 0.01)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_capped_nearest_is_exact_within_the_cap_and_beyond_it_otherwise(clouds, dtype):
+    """``nearest(index, q, cap)``: rows whose nearest anchor lies within ``cap`` get the
+    uncapped answer exactly; the others get an anchor beyond the cap, at its true distance."""
+    a, _, _ = clouds["surface"]
+    a = a.astype(dtype)
+    index = build_index(jnp.asarray(a))
+    rng = np.random.default_rng(11)
+    q = np.concatenate([off_surface_queries(a, rng, kind).astype(dtype)
+                        for kind in ("rot10", "offset", "far")])
+    q = np.concatenate([q, a[:200] + rng.normal(0, 0.002, (200, 3)).astype(dtype)])
+    ref_d = cKDTree(a.astype(np.float64)).query(q.astype(np.float64))[0]
+    cap = float(np.quantile(ref_d, 0.5))
+    idx, dist = jax.jit(nearest)(index, jnp.asarray(q), jnp.asarray(cap, dtype))
+    full_i, full_d = nearest(index, jnp.asarray(q))
+    within = np.asarray(full_d) <= cap
+    assert 0.3 < within.mean() < 0.7
+    np.testing.assert_array_equal(np.asarray(dist)[within], np.asarray(full_d)[within])
+    np.testing.assert_array_equal(np.asarray(idx)[within], np.asarray(full_i)[within])
+    assert (np.asarray(dist)[~within] > cap).all()
+    got = np.linalg.norm(a[np.asarray(idx)].astype(np.float64) - q, axis=1)
+    np.testing.assert_allclose(got, np.asarray(dist), rtol=1e-5, atol=1e-7)

@@ -370,3 +370,57 @@ def test_first_search_from_cell_starts_is_exact(where):
     q = lie.act(T, sp)
     np.testing.assert_array_equal(np.asarray(dist), np.asarray(nearest(index, q)[1]))
     _check(tp, mask, q, idx, dist)
+
+
+@pytest.mark.parametrize("frac", [0.15, 0.4, 0.9])
+def test_many_uncertified_rows_take_the_exact_search_on_those_rows(frac):
+    """More uncertified rows than the tier-2 buffer holds: the exact search runs on a Q / 4
+    or Q / 2 buffer of those rows (or, past half, on every row); the answer is the same."""
+    tp, mask, index, g, sp, T = _setup(mask_every=7)
+    q = lie.act(T, sp)
+    prev, _ = nearest(index, q)
+    n = q.shape[0]
+    bad = np.random.default_rng(2).random(n) < frac
+    far_start = jnp.asarray(np.random.default_rng(3).integers(0, tp.shape[0], n), jnp.int32)
+    start = jnp.where(jnp.asarray(bad), far_start, prev)
+    _, _, ok = wn._hop(g, g.near, g.r_near, q, start)
+    assert int(jnp.sum(~ok)) > n // wn._CAP_B
+    idx, dist = jax.jit(lambda q, p: wn.warm_nearest(_search(index), g, q, p))(q, start)
+    _check(tp, mask, q, idx, dist)
+
+
+def _capped_case():
+    """Queries of which a third sits 0.05 off the surface, a 0.02 cap, exact first answers."""
+    tp, mask, index, g, sp, T = _setup(mask_every=7)
+    sp = sp.at[::3].add(jnp.asarray([0.0, 0.0, 0.05], sp.dtype))
+    cap = jnp.asarray(0.02, sp.dtype)
+    return tp, mask, index, g, sp, T, cap
+
+
+def _check_capped(tp, mask, q, idx, dist, cap):
+    want = _brute(tp, mask, q)
+    inside = want <= float(cap)
+    assert 0 < inside.sum() < len(want)
+    np.testing.assert_allclose(np.asarray(dist)[inside], want[inside], rtol=1e-6, atol=1e-9)
+    assert (np.asarray(dist)[~inside] > float(cap)).all()
+    got = np.linalg.norm(np.asarray(tp, np.float64)[np.asarray(idx)] - np.asarray(q), axis=1)
+    np.testing.assert_allclose(got, np.asarray(dist), rtol=1e-5, atol=1e-7)
+    return want
+
+
+@pytest.mark.parametrize("frac", [0.02, 0.3])
+def test_capped_search_inside_the_warm_search(frac):
+    """A capped term's warm search over a capped exact search (what ICP with a
+    ``max_correspondence_distance`` runs): exact within the cap, beyond it otherwise, whether
+    the uncertified rows fit the tier-2 buffer (its overflow: the search on that buffer) or
+    take the search on their own rows."""
+    tp, mask, index, g, sp, T, cap = _capped_case()
+    q = lie.act(T, sp)
+    prev, _ = nearest(index, q)
+    n = q.shape[0]
+    bad = np.random.default_rng(4).random(n) < frac
+    start = jnp.where(jnp.asarray(bad), jnp.asarray(
+        np.random.default_rng(5).integers(0, tp.shape[0], n), jnp.int32), prev)
+    search = lambda x: nearest(index, x, cap)  # noqa: E731
+    idx, dist = jax.jit(lambda q, p: wn.warm_nearest(search, g, q, p, beyond=cap))(q, start)
+    _check_capped(tp, mask, q, idx, dist, cap)

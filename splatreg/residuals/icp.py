@@ -133,17 +133,18 @@ class ICP(PreparedResidual):
         return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, hop,
                         chunk=quality.jac_row_chunk)
 
-    def _search(self, index, q):
-        """Nearest target anchor of each query: ``(idx (Q,), dist (Q,))``."""
-        return nearest(index, q)
+    def _search(self, index, q, cap=None):
+        """Nearest target anchor of each query: ``(idx (Q,), dist (Q,))`` (exact within
+        ``cap``, the rejection distance: see :func:`splatreg.spatial_index.nearest`)."""
+        return nearest(index, q, cap)
 
     def _correspond(self, T, p, state: ICPState, dof: int, found=None):
         """Rows, Jacobian (``dof`` columns, or None when 0) and match distance of sources ``p``
         (``found``: their ``(idx, dist)`` correspondences, else searched here)."""
         sR = T[:3, :3]
         q = lie.act(T, p)
-        idx, dist = self._search(state.index, jax.lax.stop_gradient(q)) if found is None \
-            else found
+        idx, dist = found if found is not None else \
+            self._search(state.index, jax.lax.stop_gradient(q), state.max_distance)
         y = state.target_points[idx]
         if self.point_to_plane:
             nrm = state.target_normals[idx]
@@ -175,8 +176,10 @@ class ICP(PreparedResidual):
         return id(state.source_points), id(state.hop.ids)
 
     def match(self, T, state: ICPState, prev, hops: int = 1, beyond=None):
-        return warm_match(lambda q: self._search(state.index, q), T, state.source_points,
-                          state.hop, prev, hops, beyond, **index_tiers(state.index))
+        # `beyond`: the cap of every term sharing this search (None when one reads them all)
+        return warm_match(lambda q: self._search(state.index, q, beyond), T,
+                          state.source_points, state.hop, prev, hops, beyond,
+                          **index_tiers(state.index))
 
     def approx_match(self, T, state: ICPState, prev, hops: int = 4):
         return greedy_match(T, state.source_points, state.hop, prev, hops)
