@@ -14,8 +14,8 @@
      every edge must also be at least ``min_edge`` long (no near-collinear / duplicate samples).
      The first ``n_hypotheses`` samples that pass are kept (static shapes: if fewer pass, the
      rest are scored ``-inf``).
-  3. *Solve* Kabsch / Umeyama (:func:`splatreg.align.kabsch_umeyama`) for every kept sample at
-     once (broadcast over the hypothesis axis).
+  3. *Solve* Kabsch / Umeyama for every kept sample at once (:func:`kabsch3`: the same
+     solution as :func:`splatreg.align.kabsch_umeyama`, in closed form for 3 points).
   4. *Score* every hypothesis against every valid correspondence in one batched call
      (:func:`score_hypotheses`, the truncated-quadratic MSAC score
      ``sum_c max(0, 1 - |s R p_c + t - q_c|^2 / eps^2)``, blocked over hypotheses).
@@ -37,7 +37,7 @@ from jax import lax
 from splatreg.align import kabsch_umeyama  # a pure kernel (jit / vmap-able)
 
 __all__ = [
-    "match_features", "edge_consistent", "score_hypotheses", "ransac_hypotheses",
+    "match_features", "edge_consistent", "kabsch3", "score_hypotheses", "ransac_hypotheses",
     "distinct_best", "rotation_angle_cos",
 ]
 
@@ -135,6 +135,65 @@ def edge_consistent(P3, Q3, *, with_scale: bool, edge_tol, min_edge, scale_range
     else:
         ok = jnp.all(jnp.abs(lp - lq) <= edge_tol * jnp.maximum(lp, lq), -1)
     return long_enough & ok
+
+
+def _frame(a):
+    """Orthonormal frames ``(..., 3, 3)`` (columns ``u, v, n``) of centred triangles ``a (..., 3,
+    3)``: ``u`` along the longest vertex, ``n`` the plane normal; the identity for degenerate
+    (collinear) ones."""
+    n = jnp.cross(a[..., 1, :] - a[..., 0, :], a[..., 2, :] - a[..., 0, :])
+    r2 = jnp.sum(a * a, -1)
+    u = jnp.take_along_axis(a, jnp.argmax(r2, -1)[..., None, None], -2)[..., 0, :]
+    nn, un = jnp.linalg.norm(n, axis=-1, keepdims=True), jnp.linalg.norm(u, axis=-1, keepdims=True)
+    tiny = jnp.finfo(a.dtype).tiny
+    ok = (nn > jnp.finfo(a.dtype).eps * un * un) & (un > tiny)
+    n = jnp.where(ok, n / jnp.where(ok, nn, 1.0), jnp.asarray([0.0, 0.0, 1.0], a.dtype))
+    u = jnp.where(ok, u / jnp.where(ok, un, 1.0), jnp.asarray([1.0, 0.0, 0.0], a.dtype))
+    return jnp.stack([u, jnp.cross(n, u), n], -1)
+
+
+def kabsch3(P3, Q3, *, with_scale: bool = False):
+    """:func:`splatreg.align.kabsch_umeyama` of 3-point samples ``(..., 3, 3)`` in closed form
+    (no SVD: several times faster batched on CPU).
+
+    Centred triangles are planar, so with frames ``F_p``, ``F_q`` of their planes the
+    cross-covariance is ``F_q diag(M, 0) F_p^T`` for a ``2 x 2`` ``M``; the best rotation maps
+    plane to plane with the best in-plane rotation, or flips the plane over with the best
+    in-plane reflection (also a proper rotation in 3-D), whichever scores higher (the two
+    scores' maximum is ``M``'s nuclear norm, as the SVD solution's). Collinear samples get
+    some rotation (they are never a sound hypothesis)."""
+    mp, mq = jnp.mean(P3, -2), jnp.mean(Q3, -2)
+    a, b = P3 - mp[..., None, :], Q3 - mq[..., None, :]
+    Fa, Fb = _frame(a), _frame(b)
+    ca = jnp.einsum("...ni,...ij->...nj", a, Fa[..., :2])  # in-plane coordinates (..., 3, 2)
+    cb = jnp.einsum("...ni,...ij->...nj", b, Fb[..., :2])
+    x, y, X, Y = ca[..., 0], ca[..., 1], cb[..., 0], cb[..., 1]
+    m11, m12 = jnp.sum(X * x, -1), jnp.sum(X * y, -1)
+    m21, m22 = jnp.sum(Y * x, -1), jnp.sum(Y * y, -1)
+    c_rot, s_rot = m11 + m22, m21 - m12  # best rotation: angle atan2(s, c)
+    c_ref, s_ref = m11 - m22, m12 + m21  # best reflection
+    v_rot, v_ref = jnp.hypot(c_rot, s_rot), jnp.hypot(c_ref, s_ref)
+    flip = v_ref > v_rot
+    c, s_, v = (jnp.where(flip, c_ref, c_rot), jnp.where(flip, s_ref, s_rot),
+                jnp.maximum(v_rot, v_ref))
+    safe = jnp.where(v > 0, v, 1.0)
+    cs, sn = jnp.where(v > 0, c / safe, 1.0), jnp.where(v > 0, s_ / safe, 0.0)
+    # in-plane map in frame coordinates: rotation [[c, -s], [s, c]] or reflection
+    # [[c, s], [s, -c]] (then the normal flips: det +1 overall)
+    one, zero = jnp.ones_like(cs), jnp.zeros_like(cs)
+    g = jnp.where(flip, -1.0, 1.0)
+    Rp = jnp.stack([jnp.stack([cs, -g * sn, zero], -1),
+                    jnp.stack([sn, g * cs, zero], -1),
+                    jnp.stack([zero, zero, g * one], -1)], -2)
+    R = Fb @ Rp @ jnp.swapaxes(Fa, -1, -2)
+    if with_scale:
+        var = jnp.sum(a * a, (-2, -1))
+        ok = var > jnp.finfo(P3.dtype).eps * jnp.sum(P3 * P3, (-2, -1)) + jnp.finfo(P3.dtype).tiny
+        s = jnp.where(ok, v / jnp.where(ok, var, 1.0), 1.0)
+    else:
+        s = jnp.ones(v.shape, P3.dtype)
+    t = mq - s[..., None] * jnp.einsum("...ij,...j->...i", R, mp)
+    return R, t, s
 
 
 def score_hypotheses(R, t, s, P, Q, w, eps, *, block: int = 256):
@@ -259,7 +318,7 @@ def ransac_hypotheses(key, P, Q, valid, eps, edge_tol=0.1, min_edge=0.0,
     ok = edge_consistent(P3, Q3, with_scale=with_scale, edge_tol=edge_tol, min_edge=min_edge,
                          scale_range=scale_range) & (n_valid >= 3)
     keep = jnp.argsort(~ok, stable=True)[:n_hypotheses]
-    R, t, s = kabsch_umeyama(P3[keep], Q3[keep], with_scale=with_scale)
+    R, t, s = kabsch3(P3[keep], Q3[keep], with_scale=with_scale)
     w = valid.astype(dtype)
     score, inl = score_hypotheses(R, t, s, P, Q, w, eps, block=block)
     score = jnp.where(ok[keep], score, -jnp.inf)

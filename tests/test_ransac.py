@@ -199,3 +199,32 @@ def test_distinct_best_picks_are_pairwise_apart():
     idx2, ok2 = distinct_best(jnp.asarray(R2), jnp.zeros((10, 3)), jnp.arange(10.0), 4, 0.9)
     assert list(np.asarray(ok2)) == [True, True, False, False]
     assert np.asarray(idx2)[0] == 9 and np.asarray(idx2)[1] == 4
+
+
+@pytest.mark.parametrize("with_scale", [False, True])
+def test_kabsch3_equals_the_svd_solution(with_scale):
+    """The closed-form 3-point Kabsch / Umeyama of RANSAC's hypotheses: the SVD solution
+    (``kabsch_umeyama``) to rounding in float64, on noisy, scaled and mirror-image samples
+    (the flipped-plane branch); collinear samples still give a proper rotation."""
+    from scipy.spatial.transform import Rotation
+
+    from splatreg.align import kabsch_umeyama
+    from splatreg.ransac import kabsch3
+
+    rng = np.random.default_rng(0)
+    n = 600
+    P = rng.normal(size=(n, 3, 3))
+    R = Rotation.random(n, random_state=1).as_matrix()
+    s = rng.uniform(0.5, 2.0, n) if with_scale else np.ones(n)
+    Q = s[:, None, None] * np.einsum("nij,nkj->nki", R, P) + rng.normal(size=(n, 1, 3))
+    Q = Q + 0.2 * rng.normal(size=Q.shape)
+    Q[:200] = Q[:200, ::-1] * np.array([1.0, 1.0, -1.0])  # mirror images
+    got = kabsch3(jnp.asarray(P), jnp.asarray(Q), with_scale=with_scale)
+    want = kabsch_umeyama(jnp.asarray(P), jnp.asarray(Q), with_scale=with_scale)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-10)
+    line = np.stack([np.zeros(3), np.ones(3), 2 * np.ones(3)])[None]
+    Rl, tl, sl = kabsch3(jnp.asarray(line), jnp.asarray(line + 1.0), with_scale=with_scale)
+    Rl = np.asarray(Rl[0])
+    np.testing.assert_allclose(Rl @ Rl.T, np.eye(3), atol=1e-12)
+    assert abs(np.linalg.det(Rl) - 1) < 1e-12 and np.isfinite(np.asarray(tl)).all()
