@@ -221,7 +221,12 @@ def _decide(refined: _Refined, ks: _Keys, kt: _Keys, opts: dict):
 
 def _fast(coarse: _Coarse, ks: _Keys, kt: _Keys, v: float, fr: _Frames, iters: int,
           with_scale: bool):
-    """The RANSAC winner, polished by ``iters`` overlap-aware ICP steps on the keypoints."""
+    """The RANSAC winner, polished by ``iters`` overlap-aware ICP steps on the keypoints
+    (``0``: the refitted winner as it is, no overlap score: ``fitness`` is ``None``)."""
+    if iters == 0:
+        (R, t, s) = _HostPoses.of(coarse.best)
+        return _denormalise(R[0], t[0], s[0], fr), dict(
+            feature=dict(coarse.stats, fitness=None), score=None, path="fast")
     ks, kt = _with_tables(ks, kt, v)
     (R, t, s), (score, fit_s, fit_t) = _polish(_HostPoses.of(coarse.best), ks, kt, v, iters,
                                                with_scale)

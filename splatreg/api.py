@@ -24,7 +24,12 @@ __all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_
 log = logging.getLogger("splatreg")
 
 _INITS = ("fast", "global", "features", "robust", "learned")
-_SEED_POLISH_ITERS = 2  # init="fast": keypoint ICP steps on the RANSAC seed before the LM
+# init="fast": keypoint ICP steps on the RANSAC seed before the LM, by source size. An LM
+# iteration costs in proportion to the source rows; two keypoint steps (~10 ms) pay above
+# ~24k rows (the 30-40k bunny scans: 0.35 -> 0.27 s) and not below (the 20k grids: 16 ms
+# more for the same LM iterations).
+_SEED_POLISH_ITERS = 2
+_SEED_POLISH_ROWS = 24576
 # The default SDF term reads the anchors within 3 kernel radii among the 16-NN list of each
 # query's nearest anchor (SDF neighbours="graph"): O(N k) per iteration instead of O(N M), one
 # nearest-neighbour search per query. Beyond 3 sigma a kernel weight is < 1.2% of its peak.
@@ -100,9 +105,10 @@ def _feature_init(init, tn, sn, transform):
     t0 = time.perf_counter()
     if init == "fast":
         try:
-            # the LM refines the seed next: 2 overlap-aware ICP steps on the keypoints instead of
-            # feature_align's 8 (same accuracy after the LM on the rotation grid, ~15 ms less)
-            T, info = af.fast_init(tn, sn, transform=transform, polish_iters=_SEED_POLISH_ITERS)
+            # the LM refines the seed next: 0 or 2 overlap-aware ICP steps on the keypoints
+            # instead of feature_align's 8 (same accuracy after the LM)
+            polish = _SEED_POLISH_ITERS if (_count(sn) or 0) > _SEED_POLISH_ROWS else 0
+            T, info = af.fast_init(tn, sn, transform=transform, polish_iters=polish)
         except af.FeaturesUnavailable as e:  # documented fallback: "global", then identity
             log.info("init='fast': features unavailable (%s); falling back to 'global'", e)
             from splatreg.align import global_align
@@ -284,12 +290,25 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
         res = _package(norm.from_normalized(Tn0), _direct_info(extra), norm, transform, q, extra)
     else:
         Tn, info = _solve(res_list, target, source, Tn0, norm, transform=transform,
-                          backend=backend, max_iters=max_iters, q=q, tstate=tstate, warm=warm)
+                          backend=backend, max_iters=max_iters, q=q, tstate=tstate,
+                          warm=warm or _feature_seed(extra))
         res = _package(norm.from_normalized(Tn), info, norm, transform, q, extra)
     if refine is not None:
         res = _refine(res, target, source, transform, q, refine_kwargs)
     res.info["timings"] = dict(res.info.get("timings", {}), register_s=time.perf_counter() - t0)
     return res
+
+
+def _feature_seed(extra) -> bool:
+    """Whether the seed came from a feature registrar (no fallback): it lies within a fraction
+    of a keypoint voxel, so the solve skips its coarse stage (a strided-sample pre-solve that
+    only pays from a rough start: on the bunny pairs it cost 2-5 iterations for nothing)."""
+    info = extra.get("init_info") or {}
+    return (extra.get("init") in _FEATURE_INITS and "fallback" not in info
+            and info.get("path") != "identity")
+
+
+_FEATURE_INITS = ("fast", "features", "robust", "learned")
 
 
 def _direct_info(extra):
