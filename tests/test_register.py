@@ -347,3 +347,33 @@ def test_string_init_prepares_the_target_ahead_without_changing_the_result(monke
     monkeypatch.setattr(ICP, "prepare_target", fails_once)
     np.testing.assert_array_equal(register(target, source, **kw).T, itself.T)
     assert first == [1]
+
+
+def test_feature_seeds_skip_the_coarse_stage_and_fallbacks_keep_it(monkeypatch):
+    """After a feature seed (within a fraction of a keypoint voxel) the solve runs at full
+    size from the start; a seed from a fallback (features unavailable -> "global") keeps the
+    coarse stage of a cold start. Sources under 24k rows take the RANSAC seed unpolished."""
+    from splatreg import align_features as af
+    from splatreg import api
+
+    from splatreg import align
+
+    target, source, T = syn.make_pair("asymmetric", 20000, rotation_deg=10.0, noise=0.001,
+                                      seed=2)
+    seen = {}
+    real_fast = af.fast_init
+    monkeypatch.setattr(af, "fast_init", lambda *a, **k: seen.update(k) or real_fast(*a, **k))
+    res = register(target, source, init="fast")
+    assert seen["polish_iters"] == 0
+    assert "coarse_iters" not in res.info
+    assert syn.pose_error(np.asarray(res.T), T)["rot_deg"] < 0.5
+
+    def unavailable(*a, **k):
+        raise af.FeaturesUnavailable("test: no descriptors")
+
+    monkeypatch.setattr(af, "fast_init", unavailable)
+    monkeypatch.setattr(align, "global_align", lambda *a, **k: (np.eye(4), {}))  # a rough seed
+    fell_back = register(target, source, init="fast")
+    assert fell_back.info["init_info"]["fallback"] == "global"
+    assert fell_back.info["coarse_iters"] > 0
+    assert not api._feature_seed({"init": "robust", "init_info": {"path": "identity"}})
