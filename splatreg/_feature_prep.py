@@ -25,7 +25,6 @@ from splatreg.geometry.normals import estimate_anchor_normals
 _FPFH_RADIUS, _FPFH_MAX_NN, _NORMAL_KNN = 5.0, 100, 12  # in voxels / neighbours
 _MIN_KEYPOINTS = 16
 _FILL, _MAX_BUCKET = 0.88, 1536  # default keypoints: this fraction of a bucket, at most this
-_FAR = 1.0e4  # padded keypoints sit this far out: never anyone's neighbour
 
 
 class FeaturesUnavailable(RuntimeError):
@@ -144,27 +143,6 @@ def _bucket(m: int) -> int:
     return p * 3 // 4 if m <= p * 3 // 4 else p
 
 
-def _padding_offsets(k: int) -> np.ndarray:
-    """``k != 1`` offsets, ``_FAR`` apart and summing to zero: padded keypoints placed there
-    are nobody's neighbour and leave the centroid (which orients the normals) unchanged."""
-    if k == 0:
-        return np.zeros((0, 3))
-    ex, ey, ez = np.eye(3)
-    head = [_FAR * ey, _FAR * ez, -_FAR * (ey + ez)] if k % 2 else []
-    pairs = [sgn * _FAR * (i + 2) * ex for i in range((k - len(head)) // 2) for sgn in (1, -1)]
-    return np.array(head + pairs)
-
-
-def _fpfh_padded(cloud: Cloud, m: int, voxel: float):
-    """FPFH of the ``m`` real keypoints of a padded cloud (radius ``5 voxel``, <= 100
-    neighbours), zero rows for the padding. Every query runs on the padded shapes, so one
-    compiled search serves every cloud of a bucket."""
-    valid = jnp.arange(cloud.points.shape[0]) < m
-    idx, mask = _radius_table(cloud.points, valid, jnp.asarray(_FPFH_RADIUS * voxel,
-                                                               cloud.points.dtype))
-    return fpfh_features(cloud.points, cloud.normals, idx, mask)
-
-
 def _radius_table(points, valid, radius):
     """``(B, 100)`` neighbour table of every keypoint among the valid ones: the nearest (at most
     ``_FPFH_MAX_NN``) within ``radius``, nearest first (ties: lower index first), the point
@@ -183,30 +161,40 @@ def _radius_table(points, valid, radius):
     return jnp.asarray(idx), jnp.asarray(mask)
 
 
-def _radius_table_host(points: np.ndarray, valid: np.ndarray, radius):
+def _radius_table_host(points: np.ndarray, valid: np.ndarray, radius, first=None):
     """:func:`_radius_table` through a host k-d tree (pykdtree in the points' dtype, else scipy's
     cKDTree): the nearest ``102`` valid keypoints of each valid one (itself, 100 and one
     sentinel), cut at ``radius``, itself dropped. A row whose sentinel ties the 100th
     neighbour (exact duplicates at the cap) is queried again with more neighbours, and rows
-    holding tied distances are ordered by index, as the device table is."""
+    holding tied distances are ordered by index, as the device table is. ``first``: that
+    first query already made, ``(query, d2, nb)`` (:func:`_first_query`)."""
     b = points.shape[0]
     idx = np.repeat(np.arange(b, dtype=np.int32)[:, None], _FPFH_MAX_NN, 1)
     mask = np.zeros((b, _FPFH_MAX_NN), bool)
     vi = np.flatnonzero(valid)
     if vi.size < 2:
         return idx, mask
-    p = np.ascontiguousarray(points[vi])
-    query = _tree_query(p)
-    r2 = np.asarray(radius, p.dtype) * np.asarray(radius, p.dtype)
-    rows, k = np.arange(vi.size), min(_FPFH_MAX_NN + 2, vi.size)
+    query, d2, nb = _first_query(np.ascontiguousarray(points[vi])) if first is None else first
+    r2 = np.asarray(radius, d2.dtype) * np.asarray(radius, d2.dtype)
+    rows, k = np.arange(vi.size), nb.shape[1]
     while rows.size:
-        d2, nb = query(rows, k)
         sel, ok = _table_rows(d2, nb, rows, r2)
         idx[vi[rows]], mask[vi[rows]] = np.where(ok, vi[sel], vi[rows, None]), ok
         # a sentinel tied with the cap: a tied point may not have been returned
         tie = (k < vi.size) & (d2[:, -1] <= r2) & (d2[:, -1] == d2[:, -2])
         rows, k = rows[tie], min(2 * k, vi.size)
+        if rows.size:
+            d2, nb = query(rows, k)
     return idx, mask
+
+
+def _first_query(p: np.ndarray):
+    """``(query, d2, nb)``: the k-d tree query of :func:`_tree_query` over keypoints ``p`` and
+    its first answer, the ``102`` nearest of every row (the radius table's; the normals'
+    ``12``-NN lists are its first columns)."""
+    query = _tree_query(p)
+    d2, nb = query(np.arange(p.shape[0]), min(_FPFH_MAX_NN + 2, p.shape[0]))
+    return query, d2, nb
 
 
 def _tree_query(p: np.ndarray):
@@ -226,9 +214,11 @@ def _table_rows(d2, nb, rows, r2):
     if tied.size:  # the tree's order among exactly tied distances is its own
         o = np.lexsort((nb[tied], d2[tied]), axis=-1)
         nb[tied], keep[tied] = (np.take_along_axis(a[tied], o, 1) for a in (nb, keep))
-    # drop the row itself and the cut, keeping the order: stable sort on "not kept"
-    o = np.argsort(~keep, axis=1, kind="stable")[:, :_FPFH_MAX_NN]
-    sel, ok = np.take_along_axis(nb, o, 1), np.take_along_axis(keep, o, 1)
+    if np.all(nb[:, 0] == rows):  # each row first (no duplicate point): the rest is a prefix
+        sel, ok = nb[:, 1:_FPFH_MAX_NN + 1], keep[:, 1:_FPFH_MAX_NN + 1]
+    else:  # drop the row itself and the cut, keeping the order: stable sort on "not kept"
+        o = np.argsort(~keep, axis=1, kind="stable")[:, :_FPFH_MAX_NN]
+        sel, ok = np.take_along_axis(nb, o, 1), np.take_along_axis(keep, o, 1)
     if sel.shape[1] < _FPFH_MAX_NN:  # fewer valid keypoints than the table's width
         w = _FPFH_MAX_NN - sel.shape[1]
         sel = np.concatenate([sel, np.zeros((sel.shape[0], w), sel.dtype)], 1)
@@ -280,18 +270,25 @@ def _voxel_keypoints(points_n: np.ndarray, voxel: float, kp=None) -> np.ndarray:
 
 def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = True) -> _Keys:
     """Normals and (with ``describe``) FPFH of keypoints ``kp``, padded to ``b`` rows
-    (``feats`` is ``None`` without ``describe``)."""
+    (``feats`` is ``None`` without ``describe``). One host k-d tree query over the keypoints
+    serves both: the normals' 12-NN lists are the first columns of the FPFH radius table's
+    102-NN query."""
     m = kp.shape[0]
-    pad = np.concatenate([kp, kp.mean(0) + _padding_offsets(b - m)]).astype(dtype)
-    normals = jnp.asarray(estimate_anchor_normals(pad, knn=_NORMAL_KNN), dtype)
-    valid = jnp.asarray(np.arange(b) < m)
-    # then the padded rows move onto a real keypoint: masked everywhere (never a neighbour,
-    # never a match) and cheap as queries
-    pts = jnp.asarray(np.concatenate([kp, np.repeat(kp[:1], b - m, 0)]).astype(dtype))
-    # no neighbour search yet: the stages fit one (NNTable, common to both clouds) before any
-    # query, and the FPFH table comes from the on-device brute force of `_radius_table`
-    cloud = Cloud(pts, normals, valid, None)
-    return _Keys(cloud, _fpfh_padded(cloud, m, voxel) if describe else None, m)
+    kpd = np.ascontiguousarray(kp.astype(dtype))
+    first = _first_query(kpd)
+    normals = estimate_anchor_normals(kpd, knn=_NORMAL_KNN, neighbours=first[2])
+    # padded rows sit on the first keypoint: masked everywhere (never a neighbour, never a
+    # match), with a +z normal
+    pad_n = np.broadcast_to(np.asarray([0.0, 0.0, 1.0], dtype), (b - m, 3))
+    normals = jnp.concatenate([jnp.asarray(normals, dtype), jnp.asarray(pad_n)])
+    valid = np.arange(b) < m
+    pts = np.concatenate([kpd, np.repeat(kpd[:1], b - m, 0)])
+    cloud = Cloud(jnp.asarray(pts), normals, jnp.asarray(valid), None)
+    if not describe:
+        return _Keys(cloud, None, m)
+    idx, mask = _radius_table_host(pts, valid, _FPFH_RADIUS * voxel, first)
+    return _Keys(cloud, fpfh_features(cloud.points, normals, jnp.asarray(idx), jnp.asarray(mask)),
+                 m)
 
 
 class _Prepared(NamedTuple):
@@ -324,8 +321,6 @@ def _prepare(target, source, transform, voxel, n_keypoints, describe: bool = Tru
     kt, ks = _voxel_keypoints(tn, v, kt), _voxel_keypoints(sn, v)
     # both clouds share one padded size, so every kernel compiles once per bucket
     b = _bucket(max(len(kt), len(ks)))
-    if 1 in (b - len(kt), b - len(ks)):  # a single padding row cannot keep the centroid
-        b = _bucket(b + 1)
     # the two clouds' normals + FPFH are independent: the source's run in a second thread
     # (k-d tree queries and compiled kernels release the GIL; ~1.3x on two cores)
     with ThreadPoolExecutor(1, thread_name_prefix="splatreg-keypoints") as pool:

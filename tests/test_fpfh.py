@@ -153,6 +153,19 @@ def test_spfh_and_fpfh_equal_the_dense_numpy_reference(cloud):
     np.testing.assert_allclose(np.asarray(fpfh_features(*args)), fpfh_ref, atol=1e-9)
 
 
+def test_fpfh_dense_and_chunked_neighbour_sums_agree(cloud, monkeypatch):
+    """Up to ``_DENSE_MAX`` points the neighbour sum is one (M, M) product, beyond it chunked
+    gathers: the two paths give the same descriptors (to summation order)."""
+    from splatreg.geometry import fpfh as F
+
+    args = tuple(map(jnp.asarray, cloud))
+    dense = np.asarray(fpfh_features(*args))
+    monkeypatch.setattr(F, "_DENSE_MAX", 0)
+    chunked = np.asarray(jax.jit(F.fpfh_features.__wrapped__)(*args))
+    np.testing.assert_allclose(dense, chunked, rtol=1e-10, atol=1e-9)
+    assert np.abs(dense).sum() > 0
+
+
 def _keypoint_cloud(seed=5):
     """An f32 voxel-keypoint cloud with PCA normals, padded like the feature pipeline's (rows
     past ``m`` masked), and its <= 100-neighbour radius table from the pipeline."""

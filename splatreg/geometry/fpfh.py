@@ -52,6 +52,7 @@ __all__ = [
 
 FPFH_DIM = 33
 _BINS = 11
+_DENSE_MAX = 4096  # up to this many points the neighbour sum is a dense (M, M) product
 
 
 # --------------------------------------------------------------------------- kernels
@@ -208,12 +209,20 @@ def fpfh_features(points, normals, nbr_idx, nbr_mask):
     spfh, valid, d2 = _spfh(points, normals, nbr_idx, nbr_mask)
     w = jnp.where(valid, 1.0 / jnp.where(valid, d2, 1.0), 0.0)
 
-    def block(xs):
-        wi, idx = xs
-        acc = jnp.einsum("mk,mkj->mj", wi, spfh[idx]).reshape(-1, 3, _BINS)
+    def rescaled(acc):  # each sub-histogram of the weighted sum to 100
+        acc = acc.reshape(-1, 3, _BINS)
         tot = jnp.sum(acc, -1, keepdims=True)
         return (acc * jnp.where(tot > 0, 100.0 / jnp.where(tot > 0, tot, 1.0), 0.0)).reshape(
             -1, FPFH_DIM)
+
+    m = points.shape[0]
+    if m <= _DENSE_MAX:  # keypoint clouds: one (M, M) weight matrix, one matrix product
+        W = jnp.zeros((m, m), w.dtype).at[jnp.arange(m)[:, None], nbr_idx].add(w)
+        return spfh + rescaled(W @ spfh)
+
+    def block(xs):  # larger clouds: gathered neighbour histograms, in row chunks
+        wi, idx = xs
+        return rescaled(jnp.einsum("mk,mkj->mj", wi, spfh[idx]))
 
     return spfh + map_chunks(block, (w, nbr_idx), 1024)
 
