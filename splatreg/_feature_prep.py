@@ -67,11 +67,12 @@ class _Frames(NamedTuple):
 
 
 def _frames(pt, ps, transform) -> _Frames:
-    def rms(p, c):
-        return float(np.sqrt(np.mean(np.sum((p - c) ** 2, -1))))
+    def centre_rms(p):  # on the (3, N) transpose: row reductions are the fast ones
+        pT = np.asarray(p, np.float64).T.copy()
+        c = pT.mean(1)
+        return c, float(np.sqrt(np.mean(np.sum((pT - c[:, None]) ** 2, 0))))
 
-    ct, cs = pt.astype(np.float64).mean(0), ps.astype(np.float64).mean(0)
-    Lt, Ls = rms(pt, ct), rms(ps, cs)
+    (ct, Lt), (cs, Ls) = centre_rms(pt), centre_rms(ps)
     for name, L in (("target", Lt), ("source", Ls)):
         if not L > 0:
             raise FeaturesUnavailable(f"{name}: degenerate cloud (all points coincide)")
@@ -117,10 +118,10 @@ def _auto_voxel(points: np.ndarray, n_keypoints: int):
 
 def _voxel_keys(p: np.ndarray, voxel: float) -> np.ndarray:
     """One int64 key per point: its voxel (grid anchored at the origin), x-major."""
-    keys = np.floor(p / voxel).astype(np.int64)
-    keys -= keys.min(0, initial=0)
-    ext = keys.max(0, initial=0) + 1
-    return (keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2]
+    keys = np.floor(np.ascontiguousarray(p.T) / voxel).astype(np.int64)  # (3, N): fast rows
+    keys -= keys.min(1, initial=0)[:, None]
+    ext = keys.max(1, initial=0) + 1
+    return (keys[0] * ext[1] + keys[1]) * ext[2] + keys[2]
 
 
 def _voxel_count(p: np.ndarray, voxel: float) -> int:
