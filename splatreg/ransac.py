@@ -317,11 +317,13 @@ def ransac_hypotheses(key, P, Q, valid, eps, edge_tol=0.1, min_edge=0.0,
     P3, Q3 = P[samp], Q[samp]
     ok = edge_consistent(P3, Q3, with_scale=with_scale, edge_tol=edge_tol, min_edge=min_edge,
                          scale_range=scale_range) & (n_valid >= 3)
-    keep = jnp.argsort(~ok, stable=True)[:n_hypotheses]
+    # the first n_hypotheses passing samples (a compaction: much cheaper than a sort on CPU);
+    # the slots past the number that passed repeat sample 0 and score -inf
+    keep = jnp.nonzero(ok, size=n_hypotheses, fill_value=0)[0]
     R, t, s = kabsch3(P3[keep], Q3[keep], with_scale=with_scale)
     w = valid.astype(dtype)
     score, inl = score_hypotheses(R, t, s, P, Q, w, eps, block=block)
-    score = jnp.where(ok[keep], score, -jnp.inf)
+    score = jnp.where(jnp.arange(n_hypotheses) < jnp.sum(ok), score, -jnp.inf)
     best = jnp.argmax(score)
     Rb, tb, sb = _refit(R[best], t[best], s[best], P, Q, w, eps, refit_iters, with_scale)
     sc_b, in_b = score_hypotheses(Rb[None], tb[None], sb[None], P, Q, w, eps, block=1)
