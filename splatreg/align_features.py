@@ -6,10 +6,11 @@ mapping SOURCE points into the TARGET frame (the convention of :func:`splatreg.a
 
 * :func:`feature_align` ``mode="fast"`` (``register(init="fast")``): FPFH descriptors on
   voxel keypoints, ratio-test mutual-NN correspondences, one batched RANSAC call and a few
-  overlap-aware ICP steps on the keypoints (``polish_iters``: 8 here, 2 under
-  ``register(init="fast")``, whose LM refines the seed next). It returns only the SEED for the
-  LM. When the
-  descriptors cannot be computed or RANSAC finds no consensus it raises
+  overlap-aware ICP steps on the keypoints (``polish_iters``: 8 here; under
+  ``register(init="fast")``, whose LM refines the seed next, 2 for sources over 24k rows and
+  none below; ``0`` returns the refitted RANSAC winner with ``fitness`` ``None``). It returns
+  only the SEED for the LM. When the descriptors cannot be computed or RANSAC finds no
+  consensus it raises
   :class:`FeaturesUnavailable`, so ``register`` can fall back to ``"global"``, then identity.
 * :func:`feature_align` ``mode="features"`` (``register(init="features")``): the complete
   partial-overlap registrar. The ``n_seeds`` best distinct RANSAC hypotheses, plus (when the
@@ -133,7 +134,8 @@ def feature_align(target, source, *, transform: str = "se3", mode: str = "fast",
         ratio: Lowe ratio of the descriptor matches (relaxed to mutual-NN if too few pass).
         n_hypotheses, n_draw: RANSAC hypotheses scored / samples drawn for the prefilter.
         edge_tol: edge-length consistency tolerance of the prefilter.
-        polish_iters: overlap-aware ICP steps on the ``"fast"`` seed.
+        polish_iters: overlap-aware ICP steps on the ``"fast"`` seed (``0``: none, and no
+            overlap score: ``info["feature"]["fitness"]`` is ``None``).
         sweep: ``"features"`` basin sweep: ``"auto"`` (only when the feature result is ambiguous,
             poorly overlapping or unavailable), ``True`` or ``False``.
         sweep_rotations, sweep_iters, sweep_keep: super-Fibonacci candidates, their ICP steps,

@@ -237,7 +237,9 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
     and unusual units are handled and similar sizes reuse one compiled program. With the builtin
     backend and 16k or more source samples it runs coarse to fine (a strided sample of >= 2048
-    rows first, then every row: ``info["coarse_iters"]`` / ``info["coarse_stride"]``);
+    rows first, then every row: ``info["coarse_iters"]`` / ``info["coarse_stride"]``), except
+    after a feature seed (``"fast"`` / ``"features"`` / ``"robust"`` / ``"learned"`` without a
+    fallback), which already lies within a fraction of a keypoint voxel;
     ``info["n_iters"]`` counts the full-size iterations. Fixed robust scales and length
     fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled with the clouds). After a
     string ``init`` the solve's target preparation (k-NN lists, spatial index, normals) runs in
