@@ -25,10 +25,11 @@ cells within its best distance so far (a box of at most 4 cells a side and 256 a
 certified by its walls);
 (4) the rest (queries far from every anchor, dense boxes), compacted into 16, 64 or 128 rows
 when they fit, else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor
-(brute force), or, when more remain, goes through the exact ``search`` on the tier-2 buffer.
-When tier 1 leaves more rows than the tier-2 buffer holds (a first iteration, a large step, or
-a partial overlap's rows off the target surface), those rows alone go through ``search`` in a
-``Q / 4`` or ``Q / 2`` buffer, and past half of them every query does. So the answer always
+(brute force), or, when more remain, goes through the exact ``search``. When tier 1 leaves
+more rows than the tier-2 buffer holds (a first iteration, a large step, or a partial
+overlap's rows off the target surface), those rows alone go through ``search``. Either way
+``search`` runs on the uncertified rows only, ``Q / 16`` at a time (one compiled search shape
+per solve: each extra shape would add seconds to the first call). So the answer always
 equals the exact search's (distances are computed with the same expression; among exactly tied
 anchors the returned one may differ), and the cost follows how far the queries moved. A caller
 that rejects every pair beyond a cap passes it as ``beyond`` and a ``search`` capped there
@@ -51,7 +52,6 @@ __all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "g
 
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
-_CAP_S = (4, 2)  # more uncertified rows, up to Q / 4 or Q / 2: the exact search on those only
 _BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
 _BRUTE_SMALL = (16, 64, 128)  # ... in the smallest of these buffers (rows) that holds them
 _BOX_SIZES = (64, 256, 512, 1 << 30)  # box tier buffers (rows; the last: the tier-2 buffer)
@@ -169,10 +169,6 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     ok = ok & (prev >= 0)
     cap_b = max(1, nq // _CAP_B)
 
-    def everything(_):
-        i, d = search(q)
-        return i.astype(jnp.int32), d.astype(d2.dtype)
-
     def tier2(_):
         rows = jnp.nonzero(~ok, size=cap_b, fill_value=0)[0]
         live = jnp.arange(cap_b) < jnp.sum(~ok)
@@ -186,19 +182,29 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
             idx, dist, bad = _box_tier(box, q, rows, jnp.sqrt(e2), idx, dist, bad)
         return _brute_tier(g, q, rows, idx, dist, bad, search)
 
-    def searched(_):  # too many for the list / box tiers: the exact search on those rows only
-        def run(rows, live):
-            i3, d3 = search(q[rows])
-            return (_scatter(best, rows, i3.astype(jnp.int32), live),
-                    _scatter(jnp.sqrt(d2), rows, d3.astype(d2.dtype), live))
-
-        sizes = sorted({max(1, nq // c) for c in _CAP_S})
-        return _in_buffers(~ok, sizes, run, lambda: (best, jnp.sqrt(d2)),
-                           lambda: everything(None))
+    def searched(_):  # too many for the list / box tiers: the exact search on those rows
+        return _search_rows(search, q, ~ok, best, jnp.sqrt(d2), cap_b)
 
     n_bad = jnp.sum(~ok)
     branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2))
     return lax.switch(branch, (lambda _: (best, jnp.sqrt(d2)), tier2, searched), None)
+
+
+def _search_rows(search, q, bad, idx, dist, size: int):
+    """The exact ``search`` on the ``bad`` rows of ``q`` only, ``size`` rows per call (one
+    compiled search shape, whatever the count: the tier-2 buffer's), into ``(idx, dist)``."""
+    n = jnp.sum(bad)
+    order = jnp.nonzero(bad, size=q.shape[0], fill_value=0)[0]
+    order = jnp.concatenate([order, jnp.zeros((size,), order.dtype)])
+
+    def step(i, carry):
+        rows = lax.dynamic_slice(order, (i * size,), (size,))
+        live = i * size + jnp.arange(size) < n
+        i3, d3 = search(q[rows])
+        return (_scatter(carry[0], rows, i3.astype(jnp.int32), live),
+                _scatter(carry[1], rows, d3.astype(carry[1].dtype), live))
+
+    return lax.fori_loop(0, (n + size - 1) // size, step, (idx, dist))
 
 
 def _in_buffers(bad, sizes, run, none, over):
@@ -237,20 +243,19 @@ def _box_tier(box, q, rows, bound, idx, dist, bad):
 def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, search):
     """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
     in the smallest buffer that holds them (usually only a few rows need it), else through
-    the exact ``search`` on the whole tier-2 buffer (rows of the band just beyond a cap,
-    where no list or box certifies)."""
+    the exact ``search`` on those rows (rows of the band just beyond a cap, where no list or
+    box certifies)."""
     def run(sub, live):
         i3, d3 = _brute(g, q[rows[sub]])
         return _scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live)
 
-    def buffer():
-        i3, d3 = search(q[rows])
-        return (_scatter(idx, rows, i3.astype(jnp.int32), bad),
-                _scatter(dist, rows, d3.astype(dist.dtype), bad))
+    def searched():
+        hit = _scatter(jnp.zeros(q.shape[:1], bool), rows, bad, bad)
+        return _search_rows(search, q, hit, idx, dist, rows.shape[0])
 
     cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
     sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
-    return _in_buffers(bad, sizes, run, lambda: (idx, dist), buffer)
+    return _in_buffers(bad, sizes, run, lambda: (idx, dist), searched)
 
 
 def first_nearest(search, q):
