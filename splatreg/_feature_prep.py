@@ -277,7 +277,7 @@ def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = Tru
     m = kp.shape[0]
     kpd = np.ascontiguousarray(kp.astype(dtype))
     first = _first_query(kpd)
-    normals = estimate_anchor_normals(kpd, knn=_NORMAL_KNN, neighbours=first[2])
+    normals = estimate_anchor_normals(kpd, knn=_NORMAL_KNN, neighbours=first[2][:, :_NORMAL_KNN])
     # padded rows sit on the first keypoint: masked everywhere (never a neighbour, never a
     # match), with a +z normal
     pad_n = np.broadcast_to(np.asarray([0.0, 0.0, 1.0], dtype), (b - m, 3))

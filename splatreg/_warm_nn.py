@@ -249,9 +249,10 @@ def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, search):
         i3, d3 = _brute(g, q[rows[sub]])
         return _scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live)
 
-    def searched():
-        hit = _scatter(jnp.zeros(q.shape[:1], bool), rows, bad, bad)
-        return _search_rows(search, q, hit, idx, dist, rows.shape[0])
+    def searched():  # one call on the tier-2 buffer: the shape _search_rows calls with
+        i3, d3 = search(q[rows])
+        return (_scatter(idx, rows, i3.astype(jnp.int32), bad),
+                _scatter(dist, rows, d3.astype(dist.dtype), bad))
 
     cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
     sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
