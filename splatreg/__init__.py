@@ -11,6 +11,11 @@ import importlib
 
 __version__ = "0.1.0"
 
+# JAX's persistent compilation cache, on by default (splatreg/compile_cache.py; does not import jax)
+from splatreg import compile_cache as _compile_cache  # noqa: E402
+
+_compile_cache.enable_default()
+
 # name -> defining module (kept in one table; ``tests/test_imports.py`` checks every entry).
 _EXPORTS: dict[str, str] = {
     # registration shell
