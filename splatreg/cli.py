@@ -7,6 +7,8 @@ Subcommands:
 * ``splatreg demo [--out DIR] [--n N] [--seed S] ...`` -- generate a synthetic registration
   pair with a known transform (:func:`splatreg.synthetic.make_pair`), write ``target.ply``,
   ``source.ply`` and ``ground_truth.json`` into ``DIR`` and report it.
+* ``splatreg warmup [--sizes N ...]`` -- build the programs ``demo`` / ``align`` compile by
+  default into the persistent compilation cache (:mod:`splatreg.cli_warmup`).
 
 Each subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its arguments and
 sets ``func=cmd_<name>``; ``cmd_<name>(args) -> int`` runs it. New subcommands (``align``,
@@ -25,7 +27,7 @@ import math
 import sys
 from pathlib import Path
 
-from splatreg import __version__
+from splatreg import __version__, compile_cache
 
 __all__ = ["build_parser", "main", "splat_info", "format_info", "run_demo", "format_demo",
            "COMMANDS"]
@@ -288,7 +290,13 @@ def _add_merge(sub) -> None:
     add_merge(sub)
 
 
-COMMANDS = [_add_info, _add_demo, _add_align, _add_merge]
+def _add_warmup(sub) -> None:
+    from splatreg.cli_warmup import add_warmup
+
+    add_warmup(sub)
+
+
+COMMANDS = [_add_info, _add_demo, _add_align, _add_merge, _add_warmup]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -315,6 +323,7 @@ def main(argv=None) -> int:
     except SystemExit as e:  # --help / --version (0) and usage errors (2)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_BAD_INPUT)
     try:
+        compile_cache.enable_default()  # JAX's persistent compilation cache (no jax import)
         return int(args.func(args) or 0)
     except EXPECTED_ERRORS as e:
         print(f"splatreg: error: {_one_line(e)}", file=sys.stderr)
