@@ -1,8 +1,12 @@
 """The torch-compatible surface: torch tensors in, torch tensors out, JAX in between.
 
-Every documented function of the flat ``splatreg`` surface is wrapped with :func:`torch_compat`
-(``splatreg/__init__.py`` applies it when a name is first resolved), so a PyTorch user's script
-runs unchanged::
+Every documented function is decorated with :func:`torch_compat` where it is defined
+(``splatreg.io.load_ply``, ``splatreg.api.register``, ``splatreg.bundle.bundle_register``, ...),
+so its module path and the flat ``splatreg`` name are the same torch-compatible function;
+``splatreg/__init__.py`` wraps the remaining flat functions when a name is first resolved, and
+the documented classes (``Tracker``, ``SpatialIndex``, ``ObjectPoseEstimator``) wrap their
+methods with :func:`torch_compat_methods`. :mod:`splatreg.functional` stays pure JAX. So a
+PyTorch user's script runs unchanged::
 
     g = splatreg.load_ply("scene.ply", dtype=torch.float32)    # torch-backed Gaussians
     g2 = splatreg.apply_transform(g, T)                        # T a (4, 4) torch tensor
@@ -24,8 +28,9 @@ Rules of the wrapper:
   would do so anyway) and float outputs are cast back to float64. A ``torch.dtype`` argument is
   handed on as the matching NumPy dtype, a torch device as ``None`` (JAX's default device).
 * **Outputs** of a torch call: every JAX / NumPy array in the result, recursing into
-  ``Gaussians`` / ``Frame`` / ``RegisterResult`` (``info`` values included), tuples, lists and
-  dicts, becomes a torch tensor (``torch.from_dlpack``, zero-copy on CPU) on the device of the
+  ``Gaussians`` / ``Frame`` / ``RegisterResult`` and the result classes that set
+  ``__torch_compat_output__ = True`` (``ObjectPose``, ``BundleResult``; ``info`` values
+  included), tuples, lists and dicts, becomes a torch tensor (``torch.from_dlpack``, zero-copy on CPU) on the device of the
   first torch input (or the ``device=`` argument); floating arrays take the float dtype of the
   first floating torch input (or the ``dtype=`` argument), integer and bool arrays keep theirs.
   Python scalars, strings and other objects (a ``SpatialIndex``, say) are returned as they are.
@@ -105,12 +110,12 @@ class _Spec:
 # --------------------------------------------------------------------------- tree walking
 
 
-def _walk(x, leaf: Callable[[Any, bool], Any], containers: tuple | None, depth: int = 0,
+def _walk(x, leaf: Callable[[Any, bool], Any], containers: Callable | None, depth: int = 0,
           keep: bool = False):
     """Map ``leaf(obj, keep)`` over ``x``; containers are rebuilt only where a leaf changed.
 
-    ``leaf`` returns the replacement or the object itself. ``containers`` restricts which
-    dataclass types are entered (``None``: every dataclass instance). ``keep`` is true below
+    ``leaf`` returns the replacement or the object itself. ``containers`` is a predicate on a
+    dataclass instance saying whether to enter it (``None``: every one). ``keep`` is true below
     ``Gaussians.extras``: those per-Gaussian columns keep their own dtype (they carry the PLY
     file's raw values for byte-exact round trips) and stay host-side NumPy on the JAX side.
     """
@@ -133,7 +138,7 @@ def _walk(x, leaf: Callable[[Any, bool], Any], containers: tuple | None, depth: 
             return x
         return new if type(x) is dict else type(x)(new)
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        if containers is not None and not isinstance(x, containers):
+        if containers is not None and not containers(x):
             return x
         changed = {}
         for f in dataclasses.fields(x):
@@ -206,6 +211,14 @@ def _array_to_torch(a, torch, device, float_dtype):
 
 
 _OUTPUT_CONTAINERS = (Gaussians, Frame, RegisterResult)
+
+
+def _is_output_container(x) -> bool:
+    """Dataclasses whose arrays a torch call gets back as tensors: the core types and result
+    classes that opt in with a class attribute ``__torch_compat_output__ = True``
+    (:class:`~splatreg.object_pose.ObjectPose`, :class:`~splatreg.bundle.BundleResult`)."""
+    return isinstance(x, _OUTPUT_CONTAINERS) or bool(
+        getattr(type(x), "__torch_compat_output__", False))
 
 
 # --------------------------------------------------------------------------- public helpers
@@ -287,7 +300,7 @@ def _to_torch(tree, torch, device, float_dtype):
             return _array_to_torch(x, torch, device, None if keep else float_dtype)
         return x
 
-    return _walk(tree, leaf, _OUTPUT_CONTAINERS)
+    return _walk(tree, leaf, _is_output_container)
 
 
 # --------------------------------------------------------------------------- the wrapper

@@ -156,6 +156,7 @@ def _check_float_array(x, name: str, shape_desc: str, ndim: int | tuple[int, ...
     ndims = (ndim,) if isinstance(ndim, int) else ndim
     if len(x.shape) not in ndims:
         raise ValueError(f"{name}: expected {shape_desc}, got shape {tuple(x.shape)}")
+    _check_array_kind(x, name)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
     if not _is_traced(x):
@@ -166,6 +167,19 @@ def _check_float_array(x, name: str, shape_desc: str, ndim: int | tuple[int, ...
             bad = int(np.size(xv) - np.count_nonzero(np.isfinite(xv)))
             raise ValueError(f"{name}: contains {bad} non-finite value(s) (NaN or Inf)")
     return x
+
+
+def _check_array_kind(x, name: str) -> None:
+    """A foreign array (a torch tensor, say) whose dtype NumPy cannot read: a ``TypeError``
+    saying where the conversion happens, instead of NumPy's "cannot interpret" message."""
+    try:
+        np.dtype(x.dtype)
+    except TypeError:
+        raise TypeError(
+            f"{name}: a {type(x).__module__}.{type(x).__name__} (dtype {x.dtype}) reached a "
+            "JAX-only function; the documented splatreg functions convert torch tensors "
+            "themselves, or convert first with splatreg.torch_compat.to_jax"
+        ) from None
 
 
 def validate_points(points, name: str = "points", *, allow_empty: bool = True):
