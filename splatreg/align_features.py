@@ -71,10 +71,11 @@ from splatreg._feature_stages import (
     _INLIER, _cat, _coarse, _fast, _features, _from_seeds, _learned, _poses_from_matrix,
     _ransac_seeds,
 )
+from splatreg.torch_compat import torch_compat
 
 __all__ = [
     "FeaturesUnavailable", "CorrespondenceModel", "feature_align", "fast_init",
-    "robust_feature_align", "learned_feature_align", "voxel_downsample",
+    "robust_feature_align", "robust_or_identity", "learned_feature_align", "voxel_downsample",
 ]
 
 log = logging.getLogger("splatreg")
@@ -113,6 +114,7 @@ def _key(seed):
 # --------------------------------------------------------------------------- entry points
 
 
+@torch_compat
 def feature_align(target, source, *, transform: str = "se3", mode: str = "fast", seed=0,
                   voxel: float | None = None, n_keypoints: int | None = None, ratio: float = 0.9,
                   n_hypotheses: int = 4096, n_draw: int = 16384, edge_tol: float = 0.1,
@@ -278,6 +280,7 @@ def _robust_seeds(o3d, prep, seed: int, with_scale: bool, opts: dict):
     return _cat(*parts).take(np.arange(min(opts["n_seeds"], sum(p.s.size for p in parts)))), stats
 
 
+@torch_compat
 def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 0,
                          voxel: float | None = None, n_keypoints: int | None = None, sweep="auto",
                          **options):
@@ -308,8 +311,8 @@ def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 
         ImportError: Open3D is not installed (``pip install "splatreg[open3d]"``).
         ValueError: malformed clouds or options.
     """
-    o3d = _open3d('init="robust"')
     _check(transform)
+    o3d = _open3d('init="robust"')
     t0 = time.perf_counter()
     opts = _options(sweep, **options)
     prep = _prepare(target, source, transform, voxel, n_keypoints)
@@ -322,6 +325,24 @@ def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 
     return T, info
 
 
+def robust_or_identity(target, source, *, transform: str = "se3", **kwargs):
+    """``register(init="robust")``'s guarded form of :func:`robust_feature_align`.
+
+    Without Open3D it logs a note and returns the identity with ``info["fallback"] =
+    "identity"``, ``info["fallback_reason"]`` (the ImportError's message), ``ambiguous=True``
+    and ``confidence=0`` -- the API reference's "fall back to identity with a logged note", never
+    a silent answer. Other errors propagate.
+    """
+    _check(transform)
+    try:
+        return robust_feature_align(target, source, transform=transform, **kwargs)
+    except ImportError as e:
+        log.warning("init='robust': %s; falling back to the identity", e)
+        return np.eye(4), dict(path="identity", fallback="identity", fallback_reason=str(e),
+                               ambiguous=True, confidence=0.0, feature={})
+
+
+@torch_compat
 def learned_feature_align(target, source, *, transform: str = "se3", seed=0,
                           voxel: float | None = None, model: CorrespondenceModel | None = None,
                           n_keypoints: int | None = None, sweep="auto", n_hypotheses: int = 4096,

@@ -29,6 +29,8 @@ import numpy as np
 
 from splatreg.core.types import Gaussians, concat_gaussians, validate_gaussians, validate_transform
 from splatreg import pose_graph as pg
+from splatreg.core.validation import INIT_MODES, check_option
+from splatreg.torch_compat import torch_compat
 
 __all__ = ["bundle_register", "pairwise_consistency", "BundleResult", "auto_pairs", "chain_poses",
            "spanning_tree"]
@@ -58,7 +60,11 @@ class BundleResult:
             ``converged``, ...; empty dicts for measurements passed in).
         timings: ``pairwise_s``, ``solve_s`` (includes compilation the first time a graph
             bucket is seen), ``total_s``.
+
+    A torch call of :func:`bundle_register` gets the array fields back as torch tensors.
     """
+
+    __torch_compat_output__ = True  # splatreg.torch_compat converts its arrays for torch calls
 
     poses: np.ndarray
     edges: list
@@ -143,6 +149,7 @@ def spanning_tree(n: int, edges, ref: int = 0) -> list:
     return used
 
 
+@torch_compat
 def chain_poses(n: int, edges, rel, ref: int = 0) -> np.ndarray:
     """Sequential poses: compose measurements outward from ``ref`` along :func:`spanning_tree`
     (``T_j = T_i T_ij`` forwards, ``T_i = T_j T_ij^-1`` backwards). ``rel`` is ``(E, 4, 4)`` in
@@ -212,6 +219,7 @@ def _as_poses(poses, name="poses") -> np.ndarray:
     return P
 
 
+@torch_compat
 def pairwise_consistency(poses, rel, transform="se3"):
     """Max and mean per-edge tangent inconsistency of absolute poses against measurements.
 
@@ -243,8 +251,7 @@ def pairwise_consistency(poses, rel, transform="se3"):
 
 
 def _check_options(robust, robust_scale, reject_threshold, max_iters, damping, convergence_tol):
-    if robust is not None and robust not in _ROBUST:
-        raise ValueError(f"robust: expected 'huber', 'cauchy' or None, got {robust!r}")
+    check_option(robust, "robust", _ROBUST + (None,))
     if not (isinstance(robust_scale, str) and robust_scale == "auto"):
         c = _num(robust_scale, "robust_scale", "'auto' or a positive float")
         if not (np.isfinite(c) and c > 0):
@@ -271,6 +278,8 @@ def _num(v, name, what="a number") -> float:
 def _resolve_init(init, n: int, ref: int):
     """``(per-edge init function, absolute initial poses or None)``."""
     if init is None or isinstance(init, str):
+        if init is not None:
+            check_option(init, "init", INIT_MODES)
         return (lambda i, j: init), None
     A = np.asarray(validate_transform(np.asarray(init, np.float64), "init"), np.float64)
     if A.shape == (4, 4):
@@ -339,6 +348,7 @@ def _fuse(splats, poses, dedupe, ref):
     return fuse.voxel_dedupe(fused, fuse.auto_voxel_size(splats[ref])) if dedupe else fused
 
 
+@torch_compat
 def bundle_register(splats, ref=0, pairs="auto", *, transform="se3", init="global",
                     register_kwargs=None, max_iters=30, damping=1e-6, convergence_tol=1e-9,
                     robust="huber", robust_scale="auto", reject_threshold=0.1, fuse=False,
@@ -392,6 +402,8 @@ def bundle_register(splats, ref=0, pairs="auto", *, transform="se3", init="globa
     n, ref = len(splats), int(ref) % len(splats)
     _check_transform(transform)
     _check_options(robust, robust_scale, reject_threshold, max_iters, damping, convergence_tol)
+    for flag, name in ((fuse, "fuse"), (return_info, "return_info"), (dedupe, "dedupe")):
+        check_option(flag, name, (True, False))
     init_of, P_init = _resolve_init(init, n, ref)
     if isinstance(pairs, dict):
         edges, rel = _measured_pairs(pairs, n)

@@ -39,6 +39,7 @@ import numpy as np
 
 from splatreg.core.types import Gaussians, validate_gaussians
 from splatreg.sh import SH_C0, sh_degree_of
+from splatreg.torch_compat import torch_compat
 
 __all__ = ["load_ply", "save_ply", "from_gsplat", "to_gsplat", "RAW_PREFIX", "LAYOUT_PREFIX"]
 
@@ -284,6 +285,7 @@ def _resolve_device(device):
     )
 
 
+@torch_compat
 def load_ply(path, device=None, dtype=None) -> Gaussians:
     """Load a standard 3D Gaussian Splatting ``.ply`` into a :class:`Gaussians`.
 
@@ -299,9 +301,10 @@ def load_ply(path, device=None, dtype=None) -> Gaussians:
         path: path to the ``.ply`` file.
         device: ``None`` (JAX's default device), a ``jax.Device``, or a platform string such as
             ``"cpu"`` / ``"gpu:0"``. On the CPU the arrays alias the loader's buffers (no copy).
-            Torch devices are handled by the torch-compatible wrapper, not here.
+            A torch device (or, in a torch call, a device string) selects the device of the
+            returned tensors (:func:`~splatreg.torch_compat.torch_compat`).
         dtype: floating dtype of the arrays (numpy / JAX dtype or name; default float32).
-            float64 requires ``jax_enable_x64``.
+            float64 requires ``jax_enable_x64``. A torch dtype returns torch tensors.
 
     Returns:
         Gaussians with ``log_scales=True``.
@@ -515,6 +518,7 @@ def _create_temp(path: Path) -> tuple[int, str]:
     raise FileExistsError(f"save_ply: could not create a temporary file beside {str(path)!r}")
 
 
+@torch_compat
 def save_ply(gaussians: Gaussians, path) -> None:
     """Write a :class:`Gaussians` to a standard 3D Gaussian Splatting binary ``.ply``.
 
@@ -549,12 +553,14 @@ def save_ply(gaussians: Gaussians, path) -> None:
 # --------------------------------------------------------------------------- gsplat tensors
 
 
+@torch_compat
 def from_gsplat(means, quats, scales, opacities, colors=None, log_scales=False) -> Gaussians:
     """Wrap gsplat-style rasteriser arrays as a :class:`Gaussians` (no copy of JAX inputs).
 
     Only light normalisation: inputs become JAX arrays (``jnp.asarray``; numpy inputs are copied
     onto the default device) and ``(N, 1)`` opacities are viewed as ``(N,)``. Values are left
-    untouched. Torch tensors are handled by the torch-compatible wrapper.
+    untouched. Torch tensors in give a torch-backed result
+    (:func:`~splatreg.torch_compat.torch_compat`).
 
     Args:
         means: ``(N, 3)`` centres.
@@ -568,6 +574,8 @@ def from_gsplat(means, quats, scales, opacities, colors=None, log_scales=False) 
     Raises:
         ValueError: naming the field, for wrong shapes, non-float dtypes or non-finite values.
     """
+    if not isinstance(log_scales, (bool, np.bool_)):
+        raise ValueError(f"from_gsplat: log_scales: expected True or False, got {log_scales!r}")
     opac = jnp.asarray(opacities)
     if opac.ndim == 2 and opac.shape[1] == 1:
         opac = opac.reshape(-1)
@@ -578,6 +586,7 @@ def from_gsplat(means, quats, scales, opacities, colors=None, log_scales=False) 
     return validate_gaussians(g, "from_gsplat", require_nonempty=False)
 
 
+@torch_compat
 def to_gsplat(g: Gaussians) -> dict:
     """Unpack a :class:`Gaussians` into the keyword bundle ``gsplat.rasterization`` consumes.
 

@@ -33,6 +33,9 @@ from jax import lax
 
 from splatreg.core.types import Frame, Gaussians, validate_gaussians, validate_points
 from splatreg.core.types import validate_transform
+from splatreg.core.validation import INIT_MODES, check_option, points_as_gaussians
+from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.torch_compat import torch_compat, torch_compat_methods
 
 log = logging.getLogger("splatreg")
 
@@ -48,13 +51,22 @@ class ObjectPose:
     observation frame (``[[s R, t], [0, 1]]`` for Sim(3)); ``scale`` the recovered ``s`` (1.0
     for SE(3)); ``converged`` the solver's flag; ``info`` the :func:`splatreg.register`
     diagnostics plus ``mode`` (``"cold"`` or ``"track"``) and, when checked, ``ambiguous`` /
-    ``confidence`` / ``ambiguity`` (the partial-view check's scores).
+    ``confidence`` / ``ambiguity`` (the partial-view check's scores). ``T`` is ``T_SO`` under
+    the name :class:`~splatreg.core.types.RegisterResult` uses. A torch call gets the array
+    fields (and array ``info`` entries) back as torch tensors.
     """
+
+    __torch_compat_output__ = True  # splatreg.torch_compat converts its arrays for torch calls
 
     T_SO: np.ndarray
     scale: float = 1.0
     converged: bool = False
     info: dict = field(default_factory=dict)
+
+    @property
+    def T(self):
+        """``T_SO``, the transform taking model points into the observation frame."""
+        return self.T_SO
 
     @property
     def ambiguous(self) -> bool:
@@ -78,29 +90,16 @@ def _points_of(x, name: str) -> np.ndarray:
 
 
 def _as_splat(observation, name: str = "observation") -> Gaussians:
-    """A Gaussians target for ``register``: a Frame's point cloud becomes tiny isotropic
-    Gaussians (half the median point spacing, identity rotations, zero-logit opacities)."""
+    """A Gaussians target for ``register``: a Frame's point cloud (or a plain ``(N, 3)`` array)
+    becomes tiny isotropic Gaussians (:func:`splatreg.core.validation.points_as_gaussians`)."""
     if isinstance(observation, Gaussians):
         return validate_gaussians(observation, name)
-    if not isinstance(observation, Frame):
-        raise ValueError(f"{name}: expected a Gaussians or a Frame with a point_cloud, "
-                         f"got {type(observation).__name__}")
-    pts = _points_of(observation, name)
-    sp = _spacing(pts.astype(np.float64))
-    n, dt = pts.shape[0], pts.dtype
-    s = 0.5 * sp if sp > 0 else 1e-3
-    return Gaussians(jnp.asarray(pts), jnp.tile(jnp.asarray([1, 0, 0, 0], dt), (n, 1)),
-                     jnp.full((n, 3), s, dt), jnp.zeros((n,), dt))
-
-
-def _spacing(p: np.ndarray, m: int = 1024) -> float:
-    """Median nearest-neighbour distance, from an even ``m``-point subsample (host brute force)
-    scaled by ``sqrt(m / N)`` -- the spacing of a surface sampling shrinks like ``N^-1/2``."""
-    q = _even(p, m)
-    d2 = np.sum((q[:, None, :] - q[None, :, :]) ** 2, -1)
-    np.fill_diagonal(d2, np.inf)
-    d = np.sqrt(d2.min(1))
-    return float(np.median(d[np.isfinite(d)]) * np.sqrt(len(q) / len(p))) if len(q) > 1 else 0.0
+    if isinstance(observation, Frame):
+        return points_as_gaussians(_points_of(observation, name), f"{name}.point_cloud")
+    if hasattr(observation, "shape"):
+        return points_as_gaussians(observation, name)
+    raise ValueError(f"{name}: expected a Gaussians, a Frame with a point_cloud or an (N, 3) "
+                     f"array, got {type(observation).__name__}")
 
 
 def _even(p: np.ndarray, m: int) -> np.ndarray:
@@ -202,6 +201,7 @@ def _candidates(T, obs, model_p, n_random: int):
     return R0, t0, s
 
 
+@torch_compat
 def view_ambiguity(model, observation, T_SO, *, n_random=24, n_obs=256, n_model=1024, iters=12,
                    keep=0.9, point_weight=0.1, gap_deg=25.0, ambiguity_ratio=1.25):
     """Does the observation determine the pose? Returns a diagnostics dict.
@@ -264,6 +264,7 @@ def _no_features(e: Exception) -> bool:
     return isinstance(e, FeaturesUnavailable)
 
 
+@torch_compat
 def estimate_object_pose(model, observation, *, init="fast", transform="se3", residuals=None,
                          backend="builtin", max_iters=None, quality="full", check_ambiguity=True):
     """Estimate the 6-DoF pose ``T_SO`` of a known model splat from an observation.
@@ -295,6 +296,7 @@ def estimate_object_pose(model, observation, *, init="fast", transform="se3", re
     """
     from splatreg.api import register
 
+    check_option(check_ambiguity, "check_ambiguity", (True, False))
     model = validate_gaussians(model, "model")
     target = _as_splat(observation)
     kw = dict(residuals=residuals, transform=transform, backend=backend, max_iters=max_iters,
@@ -321,7 +323,9 @@ class ObjectPoseEstimator:
     truncated SDF, no global search). ``residuals`` (extension, default ``None``) replaces the
     residual set of both the cold frame and the tracked ones, e.g. an overlap-safe trimmed ICP
     for partial views. JAX note: the estimator holds Python state (the last pose); each
-    frame's solve is the same pure compiled function ``register`` uses.
+    frame's solve is the same pure compiled function ``register`` uses. Torch inputs (the
+    model, observations) give torch results, and the kept warm-start pose (:attr:`pose`) is the
+    last returned ``T_SO``, in the caller's framework.
     """
 
     def __init__(self, model, *, transform="se3", init="fast", track_iters=4, quality="full",
@@ -331,8 +335,12 @@ class ObjectPoseEstimator:
         if isinstance(track_iters, bool) or not isinstance(track_iters, (int, np.integer)) \
                 or track_iters < 1:
             raise ValueError(f"track_iters: expected an int >= 1, got {track_iters!r}")
-        if not isinstance(init, str) and init is not None:
+        if isinstance(init, str):
+            check_option(init, "init", INIT_MODES)
+        elif init is not None:
             init = np.asarray(validate_transform(np.asarray(init, np.float64), "init"))
+        if not isinstance(quality, QualityConfig):
+            resolve_quality(quality)  # ValueError naming the valid choices, at construction
         self.model = validate_gaussians(model, "model")
         self.transform, self.init, self.quality = transform, init, quality
         self.residuals = None if residuals is None else list(residuals)
@@ -350,19 +358,32 @@ class ObjectPoseEstimator:
 
     def estimate(self, observation) -> ObjectPose:
         """Estimate ``T_SO`` for a new observation, warm-started after the first frame."""
-        if self._pose is None:
-            out = estimate_object_pose(self.model, observation, init=self.init,
-                                       transform=self.transform, residuals=self.residuals,
-                                       quality=self.quality)
-        else:
-            from splatreg.api import track
-
-            res = track(_as_splat(observation), self.model, self._pose,
-                        residuals=self.residuals, transform=self.transform,
-                        max_iters=self.track_iters, quality=self.quality)
-            out = _package(res, "track")
+        out = _estimate_frame(self.model, observation, self._pose, transform=self.transform,
+                              init=self.init, residuals=self.residuals, quality=self.quality,
+                              track_iters=self.track_iters)
         self._pose = out.T_SO
         return out
+
+
+torch_compat_methods(ObjectPoseEstimator, ["__init__"])
+
+
+@torch_compat
+def _estimate_frame(model, observation, prev_pose, *, transform, init, residuals, quality,
+                    track_iters) -> ObjectPose:
+    """One :meth:`ObjectPoseEstimator.estimate` step with its state passed in: the cold
+    :func:`estimate_object_pose` when ``prev_pose`` is ``None``, else :func:`splatreg.track`
+    from ``prev_pose``. The pose comes back in the caller's framework (torch for torch calls),
+    which is what the estimator keeps as its warm start."""
+    if prev_pose is None:
+        return estimate_object_pose(model, observation, init=init, transform=transform,
+                                    residuals=residuals, quality=quality)
+    from splatreg.api import track
+
+    res = track(_as_splat(observation), model, np.asarray(prev_pose, np.float64),
+                residuals=residuals, transform=transform, max_iters=track_iters,
+                quality=quality)
+    return _package(res, "track")
 
 
 # --------------------------------------------------------------------------- metrics
@@ -388,6 +409,7 @@ def _add(p, A, B):
     return jnp.mean(jnp.linalg.norm(_apply(A, p) - _apply(B, p), axis=-1))
 
 
+@torch_compat
 def add_metric(model, T_pred, T_gt) -> float:
     """Hinterstoisser ADD: ``mean_i ||T_pred x_i - T_gt x_i||`` over the model points ``x_i``.
 
@@ -407,6 +429,7 @@ def _adds(p, A, B, chunk: int = 256):
     return jnp.mean(jnp.sqrt(d2))
 
 
+@torch_compat
 def adds_metric(model, T_pred, T_gt, *, max_pts=4000) -> float:
     """ADD-S: ``mean_i min_j ||T_pred x_i - T_gt x_j||`` (closest-point ADD, symmetric objects).
 
@@ -420,6 +443,7 @@ def adds_metric(model, T_pred, T_gt, *, max_pts=4000) -> float:
     return float(_adds(p[:: max(1, math.ceil(p.shape[0] / int(max_pts)))], A, B))
 
 
+@torch_compat
 def add_auc(errors, *, max_threshold=0.1, n_steps=1000) -> float:
     """Area under the ADD / ADD-S accuracy-threshold curve (the YCB-Video AUC), in ``[0, 1]``.
 

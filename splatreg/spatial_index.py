@@ -18,6 +18,8 @@ JAX-native entry points (pure, jit/vmap-able, index passed as an argument):
 certified) and :func:`cell_anchor` (a start anchor per query). The methods of
 :class:`SpatialIndex` are the documented host-side API: they validate inputs and raise
 :class:`ValueError` naming the problem, and return ``jax.Array`` results (indices int32).
+They and the constructor also take torch tensors (:mod:`splatreg.torch_compat`): the index
+holds JAX arrays, and a call with torch inputs returns torch tensors.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 from splatreg import _grid
 from splatreg._knn import block_knn, knn_ids
 from splatreg.core.types import Gaussians, validate_points
+from splatreg.torch_compat import torch_compat, torch_compat_methods
 
 __all__ = ["SpatialIndex", "build_index", "knn_query", "nearest", "nearest_within",
            "cell_anchor"]
@@ -316,6 +319,9 @@ class SpatialIndex:
 
 jax.tree_util.register_pytree_node(
     SpatialIndex, SpatialIndex._tree_flatten, SpatialIndex._tree_unflatten)
+# torch tensors in (points, queries, bounds) -> JAX inside, torch results out (int64 indices)
+torch_compat_methods(SpatialIndex, ["__init__", "knn", "knn_batch", "radius", "radius_batch",
+                                    "region"])
 
 
 def index_with_spacing(points, cell, spacing, *, mask=None) -> SpatialIndex:
@@ -329,13 +335,15 @@ def index_with_spacing(points, cell, spacing, *, mask=None) -> SpatialIndex:
     return obj
 
 
+@torch_compat
 def build_index(g, cell=None, mask=None) -> SpatialIndex:
     """Build a :class:`SpatialIndex` over a splat's means (or a raw ``(M, 3)`` array).
 
     Convenience constructor: accepts a :class:`~splatreg.core.types.Gaussians` (indexes its
     means) or a point array directly. ``cell`` ``None`` auto-sizes from the median anchor
     spacing (see :class:`SpatialIndex`). ``mask`` (``(M,)`` bool) marks padded rows that must
-    never be returned. Traceable: may be called inside ``jit``.
+    never be returned. Traceable: may be called inside ``jit``. A torch ``g`` builds the same
+    (JAX) index; its query methods take and return torch tensors.
     """
     pts = g.means if isinstance(g, Gaussians) else g
     return SpatialIndex(pts, cell, mask=mask)
