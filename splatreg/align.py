@@ -63,6 +63,7 @@ from jax import lax
 
 from splatreg.core import lie
 from splatreg.core.types import Gaussians, validate_gaussians, validate_points
+from splatreg.core.validation import check_option
 
 __all__ = ["global_align", "kabsch_umeyama", "super_fibonacci_quaternions"]
 
@@ -119,6 +120,7 @@ def kabsch_umeyama(P, Q, w=None, *, with_scale: bool = False):
         where the cross-covariance's singular values are distinct (the SVD's derivative is
         undefined at repeated ones).
     """
+    check_option(with_scale, "with_scale", (True, False))
     P = jnp.asarray(P)
     Q = jnp.asarray(Q, P.dtype)
     w = jnp.ones(P.shape[:-1], P.dtype) if w is None else jnp.asarray(w).astype(P.dtype)

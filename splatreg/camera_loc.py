@@ -28,6 +28,8 @@ import numpy as np
 from splatreg.core import lie
 from splatreg.core.types import Frame, Gaussians, RegisterResult, validate_gaussians
 from splatreg.cameras import orbit_pose
+from splatreg.core.validation import check_option
+from splatreg.torch_compat import torch_compat
 
 __all__ = ["localize_camera", "coarse_localize_camera"]
 
@@ -40,6 +42,7 @@ _MIN_OPACITY = 0.1
 # --------------------------------------------------------------------------- localize_camera
 
 
+@torch_compat
 def localize_camera(splat, frame, init_T_WC, *, iters=150, lr=0.01, refold_every=40,
                     mask_to_rendered=True, huber_k=None, sh_degree=None, coarse_kwargs=None,
                     grad_mode="rev", capacity=None):
@@ -103,6 +106,7 @@ def localize_camera(splat, frame, init_T_WC, *, iters=150, lr=0.01, refold_every
         _check_positive(huber_k, "huber_k")
     if grad_mode not in _GRAD_MODES:
         raise ValueError(f"grad_mode: expected one of {_GRAD_MODES}, got {grad_mode!r}")
+    check_option(mask_to_rendered, "mask_to_rendered", (True, False))
     coarse = None
     if isinstance(init_T_WC, str):
         if init_T_WC != "coarse":
@@ -263,6 +267,7 @@ def _adam_kernel(arrays, T0, rgb, mask, K, d, lr, huber_k, near, iters, refold, 
 # --------------------------------------------------------------------------- coarse sweep
 
 
+@torch_compat
 def coarse_localize_camera(splat, frame, *, candidates=None, n_az=12, n_el=5, radius=None,
                            grid=24, dilate=2, return_score=False, up=(0.0, 0.0, 1.0),
                            refine_rounds=3, fg_threshold=0.05):
@@ -303,6 +308,7 @@ def coarse_localize_camera(splat, frame, *, candidates=None, n_az=12, n_el=5, ra
     for name, v, lo in (("n_az", n_az, 1), ("n_el", n_el, 1), ("grid", grid, 4),
                         ("dilate", dilate, 0), ("refine_rounds", refine_rounds, 0)):
         _check_int(v, name, lo)
+    check_option(return_score, "return_score", (True, False))
     height, width = _frame_hw(frame)
     gx, gy = int(grid), max(1, int(round(grid * height / width)))
     query = _dilate_np(_query_occupancy(frame, gx, gy, fg_threshold), dilate)

@@ -38,6 +38,8 @@ import numpy as np
 
 from splatreg.core.types import Gaussians, validate_gaussians
 from splatreg.geometry._search import pairwise_sq_dists
+from splatreg.core.validation import check_option
+from splatreg.torch_compat import torch_compat
 
 __all__ = ["voxel_dedupe", "knn_dedupe", "auto_voxel_size", "auto_knn_radius"]
 
@@ -77,6 +79,7 @@ def _auto_size(g: Gaussians, mult: float) -> float:
     return 1.0
 
 
+@torch_compat
 def auto_voxel_size(g) -> float:
     """Dedupe voxel edge: ``_VOXEL_SPACING_MULT`` x the median nearest-neighbour spacing.
 
@@ -87,6 +90,7 @@ def auto_voxel_size(g) -> float:
     return _auto_size(validate_gaussians(g, "g", require_nonempty=False), _VOXEL_SPACING_MULT)
 
 
+@torch_compat
 def auto_knn_radius(g) -> float:
     """KNN-dedupe radius: ``_KNN_RADIUS_MULT`` (0.5) x the median nearest-neighbour spacing.
 
@@ -116,6 +120,7 @@ def _priority(g: Gaussians) -> np.ndarray:
 # --------------------------------------------------------------------------- voxel pass
 
 
+@torch_compat
 def voxel_dedupe(g, voxel=None):
     """Collapse near-coincident Gaussians to one per voxel, keeping the highest-opacity one.
 
@@ -158,6 +163,7 @@ def voxel_dedupe(g, voxel=None):
 # --------------------------------------------------------------------------- radius pass
 
 
+@torch_compat
 def knn_dedupe(g, radius=None, *, use_index=False):
     """Cross-splat radius dedupe: keep the highest-opacity survivor within every radius ball.
 
@@ -180,6 +186,7 @@ def knn_dedupe(g, radius=None, *, use_index=False):
     Raises:
       ValueError: malformed splat or ``radius`` not a finite number > 0.
     """
+    check_option(use_index, "use_index", (True, False))
     g = validate_gaussians(g, "g", require_nonempty=False)
     if len(g) <= 1:
         return g

@@ -52,6 +52,8 @@ import numpy as np
 
 from splatreg.core.types import validate_gaussians, validate_points
 from splatreg.geometry._search import _as_int, knn_brute, map_chunks, pairwise_sq_dists
+from splatreg.core.validation import check_option
+from splatreg.torch_compat import torch_compat
 
 __all__ = ["gaussian_sdf", "gaussian_sdf_grad", "sdf_field", "sdf_field_trunc"]
 
@@ -226,6 +228,7 @@ def sdf_field_trunc(anchors, normals, weights, points, sigma, *, k: int, trunc_s
 # --------------------------------------------------------------------------- shell
 
 
+@torch_compat
 def gaussian_sdf(gaussians, points, *, sigma, normals=None, trunc_sigmas=None, use_opacity=False,
                  knn=50, chunk_size=2048, index=None):
     """Sample the Gaussian-SDF proxy and its unit surface normal ``n~`` at ``points``.
@@ -260,6 +263,7 @@ def gaussian_sdf(gaussians, points, *, sigma, normals=None, trunc_sigmas=None, u
     return d, nt
 
 
+@torch_compat
 def gaussian_sdf_grad(gaussians, points, *, sigma, normals=None, use_opacity=False, knn=50,
                       chunk_size=2048, trunc_sigmas=None, index=None):
     """Signed distance and its EXACT spatial gradient ``grad_p d``, in closed form (no autodiff).
@@ -284,6 +288,7 @@ def _shell(gaussians, points, sigma, normals, trunc_sigmas, use_opacity, knn, ch
     if not jnp.issubdtype(pts.dtype, jnp.floating):  # pragma: no cover - validate_points checks
         raise ValueError("points: expected a floating dtype")
     _check_positive(sigma, "sigma")
+    check_option(use_opacity, "use_opacity", (True, False))
     knn = _as_int(knn, "knn")
     chunk_size = _as_int(chunk_size, "chunk_size")
     means = jnp.asarray(g.means, pts.dtype)

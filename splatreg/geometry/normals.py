@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import Gaussians, validate_points
+from splatreg.core.validation import check_option
 from splatreg.geometry._search import _as_int
 
 __all__ = ["estimate_anchor_normals", "pca_normals", "orient_away_from"]
@@ -136,6 +137,7 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
     """
     pts = points.means if isinstance(points, Gaussians) else points
     pts = validate_points(pts, "points", allow_empty=False)
+    check_option(return_neighbours, "return_neighbours", (True, False))
     knn = _as_int(knn, "knn")
     if knn < 3:
         raise ValueError(f"knn: a PCA normal needs at least 3 neighbours, got knn={knn}")
