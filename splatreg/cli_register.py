@@ -17,18 +17,34 @@ __all__ = ["add_align", "add_merge", "cmd_align", "cmd_merge", "register_demo", 
 
 
 class Progress:
-    """Minimal stage reporter: ``with Progress("loading")`` prints ``... done (0.4 s)``."""
+    """Minimal stage reporter on stderr: ``with prog.stage("loading")`` prints
+    ``loading ... done (0.40 s)``.
+
+    A stage's line stays open while it runs. Anything else printed first ends it: a
+    :meth:`note` goes on a line of its own (the stage then reports ``<msg> done (...)`` on a
+    new line), and a stage that raises ends its line with `` failed`` before the exception
+    propagates, so the CLI's ``splatreg: error: ...`` is always a line of its own.
+    """
 
     def __init__(self, quiet: bool = False, stream=None):
         self.quiet = quiet
         self.stream = stream or sys.stderr
+        self._open = False  # a stage line is waiting for its ending
 
     def stage(self, msg: str):
         return _Stage(self, msg)
 
     def note(self, msg: str):
         if not self.quiet:
+            self._end_line("")
             print(msg, file=self.stream, flush=True)
+
+    def _end_line(self, text: str) -> bool:
+        """End an open stage line with ``text``; whether one was open."""
+        was_open, self._open = self._open, False
+        if was_open:
+            print(text, file=self.stream, flush=True)
+        return was_open
 
 
 class _Stage:
@@ -38,18 +54,20 @@ class _Stage:
     def __enter__(self):
         self.t0 = time.perf_counter()
         if not self.p.quiet:
+            self.p._end_line("")
             print(f"{self.msg} ...", end="", file=self.p.stream, flush=True)
+            self.p._open = True
         return self
 
     def __exit__(self, exc_type, *_):
         if self.p.quiet:
             return
-        if exc_type is None:
-            print(f" done ({time.perf_counter() - self.t0:.2f} s)", file=self.p.stream, flush=True)
-        elif getattr(self.p.stream, "isatty", lambda: False)():
-            print("\r\033[K", end="", file=self.p.stream, flush=True)  # the error line replaces it
-        else:
-            print(" ", end="", file=self.p.stream, flush=True)  # error continues this line
+        if exc_type is not None:
+            self.p._end_line(" failed")
+            return
+        done = f"done ({time.perf_counter() - self.t0:.2f} s)"
+        if not self.p._end_line(f" {done}"):
+            print(f"{self.msg} {done}", file=self.p.stream, flush=True)
 
 
 def _init_arg(text: str):
