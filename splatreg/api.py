@@ -17,7 +17,10 @@ import numpy as np
 from splatreg import _conditioning as cond
 from splatreg.core.types import Frame, Gaussians, RegisterResult, concat_gaussians, validate_gaussians
 from splatreg.core.types import validate_transform
+from splatreg.core.validation import INIT_MODES, check_option, flag_degenerate
+from splatreg.core.validation import is_point_array, points_as_gaussians
 from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.torch_compat import torch_compat
 
 __all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_residuals"]
 
@@ -67,13 +70,18 @@ def _check_choice(value, name, choices):
         raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
 
 
+def _shape_note(x) -> str:
+    return f" of shape {tuple(x.shape)}" if hasattr(x, "shape") else ""
+
+
 def _validate_pair(target, source, residuals, check_target=True):
     if check_target and (residuals is None or isinstance(target, Gaussians)):
         validate_gaussians(target, "target", require_nonempty=residuals is None)
     if isinstance(source, Gaussians):
         validate_gaussians(source, "source", require_nonempty=True)
     elif not isinstance(source, Frame):
-        raise ValueError(f"source: expected a Gaussians or a Frame, got {type(source).__name__}")
+        raise ValueError(f"source: expected a Gaussians, a Frame or an (N, 3) point array, got "
+                         f"{type(source).__name__}{_shape_note(source)}")
 
 
 def _initial_pose(init, target, source, transform, norm, q):
@@ -122,7 +130,7 @@ def _feature_init(init, tn, sn, transform):
     elif init == "features":
         T, info = af.feature_align(tn, sn, transform=transform, mode="features")
     elif init == "robust":
-        T, info = af.robust_feature_align(tn, sn, transform=transform)
+        T, info = af.robust_or_identity(tn, sn, transform=transform)
     else:
         T, info = af.learned_feature_align(tn, sn, transform=transform)
     return np.asarray(T, np.float64), {"init": init, "init_info": info,
@@ -223,6 +231,7 @@ def _exact_similarity(T, s: float):
     return T
 
 
+@torch_compat
 def register(target, source, *, residuals=None, init=None, transform="se3", backend="builtin",
              max_iters=None, quality="full", refine=None, refine_kwargs=None):
     """Register ``source`` onto ``target``; returns a :class:`RegisterResult`.
@@ -246,13 +255,41 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     a background thread while the init computes the seed, so it is mostly hidden on a machine
     with a spare core; the result is the same.
 
+    ``target`` / ``source`` may also be plain ``(N, 3)`` point arrays: a point cloud becomes
+    isotropic Gaussians of radius half its median point spacing
+    (:func:`splatreg.core.validation.points_as_gaussians`). Torch tensors in give torch
+    tensors out (:mod:`splatreg.torch_compat`). A pose the data cannot determine (a cloud of
+    fewer than 3 distinct or of collinear points, a rank-deficient normal matrix at the
+    solution) comes back with ``converged=False`` and ``info["degenerate"]`` saying why
+    (:func:`splatreg.core.validation.degenerate_reason`).
+
     Raises:
         ValueError: bad inputs, ``transform``, ``init``, ``quality``, ``backend`` or ``max_iters``.
         NotImplementedError: ``backend="gtsam"``.
     """
-    return _register(target, source, residuals=residuals, init=init, transform=transform,
-                     backend=backend, max_iters=max_iters, quality=quality, refine=refine,
-                     refine_kwargs=refine_kwargs)
+    target, source = _as_cloud(target, "target"), _as_cloud(source, "source")
+    if isinstance(init, str):
+        check_option(init, "init", INIT_MODES)
+    _check_backend_name(backend)
+    res = _register(target, source, residuals=residuals, init=init, transform=transform,
+                    backend=backend, max_iters=max_iters, quality=quality, refine=refine,
+                    refine_kwargs=refine_kwargs)
+    return flag_degenerate(res, target, source)
+
+
+def _check_backend_name(backend) -> None:
+    """``backend`` checked before any work: a ValueError naming the choices for an unknown
+    name (the solver itself raises for the recognised engines it cannot run)."""
+    from splatreg.solvers import BACKENDS
+
+    known = BACKENDS + ("pypose", "theseus", "gtsam")
+    if not (isinstance(backend, str) and backend.strip().lower() in known):
+        check_option(backend, "backend", BACKENDS)
+
+
+def _as_cloud(x, name):
+    """A plain ``(N, 3)`` point array as a splat of isotropic Gaussians; anything else as is."""
+    return points_as_gaussians(x, name) if is_point_array(x) else x
 
 
 def _register(target, source, *, residuals, init, transform, backend="builtin", max_iters,
@@ -339,6 +376,7 @@ def _count(x):
     return None
 
 
+@torch_compat
 def merge(gaussians_list, ref=0, *, residuals=None, transform="sim3", init="global", dedupe=True,
           dedupe_method="voxel", voxel=None, knn_radius=None, max_iters=None, quality="full",
           refine=None, refine_kwargs=None, progress=None):
@@ -346,7 +384,9 @@ def merge(gaussians_list, ref=0, *, residuals=None, transform="sim3", init="glob
 
     See the API reference. ``progress`` is an optional callable ``progress(i, n, result)``
     invoked after each pairwise registration (the CLI uses it for its progress display).
-    Raises ``ValueError`` on an empty list, an out-of-range ``ref`` or bad ``dedupe_method``.
+    Entries may be plain ``(N, 3)`` point arrays (point clouds, as in :func:`register`).
+    Raises ``ValueError`` on an empty list, an out-of-range ``ref`` or a bad option (``dedupe``,
+    ``dedupe_method``, ``transform``, ``init``), naming it and the valid choices.
     """
     from splatreg import fuse
     from splatreg.transform import apply_transform as _apply
@@ -357,7 +397,12 @@ def merge(gaussians_list, ref=0, *, residuals=None, transform="sim3", init="glob
     if not isinstance(ref, (int, np.integer)) or not -len(gs) <= ref < len(gs):
         raise ValueError(f"ref: index {ref!r} out of range for {len(gs)} splats")
     _check_choice(dedupe_method, "dedupe_method", ("voxel", "knn"))
+    check_option(dedupe, "dedupe", (True, False))
+    check_option(transform, "transform", ("se3", "sim3"))
+    if isinstance(init, str):
+        check_option(init, "init", INIT_MODES)
     ref = int(ref) % len(gs)
+    gs = [_as_cloud(g, f"gaussians_list[{i}]") for i, g in enumerate(gs)]
     for i, g in enumerate(gs):
         validate_gaussians(g, f"gaussians_list[{i}]")
     out = []
@@ -441,6 +486,7 @@ class Tracker:
         return res
 
 
+@torch_compat
 def track(target, source, init, *, residuals=None, transform="se3", max_iters=4,
           trunc_sigmas=3.0, quality="full"):
     """The warm-start fast path: a few LM iterations from ``init``, no global search.
