@@ -426,3 +426,71 @@ def test_flat_surface_function_with_torch_matches_jax(name):
         if t.is_floating_point():
             assert t.dtype == torch.float32
         np.testing.assert_allclose(t.numpy(), np.asarray(r), rtol=1e-6, atol=1e-6)
+
+
+# the functions the API reference documents at their module paths
+_DOCUMENTED = [
+    "splatreg.api.register", "splatreg.api.merge", "splatreg.bundle.bundle_register",
+    "splatreg.bundle.pairwise_consistency", "splatreg.object_pose.estimate_object_pose",
+    "splatreg.object_pose.add_metric", "splatreg.object_pose.adds_metric",
+    "splatreg.object_pose.add_auc", "splatreg.camera_loc.localize_camera",
+    "splatreg.camera_loc.coarse_localize_camera", "splatreg.io.load_ply", "splatreg.io.save_ply",
+    "splatreg.io.from_gsplat", "splatreg.io.to_gsplat",
+    "splatreg.geometry.gaussian_sdf.gaussian_sdf",
+    "splatreg.geometry.gaussian_sdf.gaussian_sdf_grad", "splatreg.fuse.voxel_dedupe",
+    "splatreg.fuse.knn_dedupe", "splatreg.fuse.auto_voxel_size", "splatreg.fuse.auto_knn_radius",
+    "splatreg.spatial_index.build_index",
+]
+
+
+@pytest.mark.parametrize("path", _DOCUMENTED)
+def test_documented_module_paths_are_the_torch_compatible_functions(path):
+    import importlib
+
+    module, name = path.rsplit(".", 1)
+    fn = getattr(importlib.import_module(module), name)
+    assert getattr(fn, "__splatreg_torch_compat__", False), path
+    assert getattr(splatreg, name) is fn  # the flat name is the same object
+
+
+def test_documented_classes_wrap_their_array_methods():
+    from splatreg.api import Tracker
+    from splatreg.object_pose import ObjectPoseEstimator
+    from splatreg.spatial_index import SpatialIndex
+
+    for cls, names in ((SpatialIndex, ["__init__", "knn", "knn_batch", "radius", "radius_batch",
+                                       "region"]),
+                       (ObjectPoseEstimator, ["__init__"]), (Tracker, ["__init__", "track"])):
+        for n in names:
+            assert getattr(getattr(cls, n), "__splatreg_torch_compat__", False), (cls, n)
+
+
+def test_functional_stays_pure_jax():
+    import splatreg.functional as F
+
+    wrapped = [n for n in dir(F) if getattr(getattr(F, n), "__splatreg_torch_compat__", False)]
+    assert wrapped == []
+
+
+def test_module_level_validation_names_a_torch_array():
+    from splatreg.core.types import validate_gaussians
+
+    g = _splat_torch()
+    with pytest.raises(TypeError, match="torch_compat"):
+        validate_gaussians(g)
+    assert isinstance(splatreg.validate_gaussians(g).means, torch.Tensor)  # the flat one converts
+
+
+def test_result_classes_come_back_as_tensors():
+    from splatreg.bundle import BundleResult
+    from splatreg.object_pose import ObjectPose
+
+    op = to_torch(ObjectPose(np.eye(4), 1.0, True, {"ambiguity": {"s": np.ones(2)}}))
+    assert isinstance(op.T, torch.Tensor) and op.T is op.T_SO
+    assert isinstance(op.info["ambiguity"]["s"], torch.Tensor)
+    z = np.zeros(0)
+    br = to_torch(BundleResult(np.tile(np.eye(4), (2, 1, 1)), [(0, 1)], {(0, 1): np.eye(4)}, z,
+                               z, [], 0.0, 0.0, np.tile(np.eye(4), (2, 1, 1)), 0.0, 0.0, 1.0, 3,
+                               True, 0.0))
+    assert isinstance(br.poses, torch.Tensor) and isinstance(br.rel[(0, 1)], torch.Tensor)
+    assert br.edges == [(0, 1)] and br.n_iters == 3
