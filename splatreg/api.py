@@ -267,7 +267,8 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
         ValueError: bad inputs, ``transform``, ``init``, ``quality``, ``backend`` or ``max_iters``.
         NotImplementedError: ``backend="gtsam"``.
     """
-    target, source = _as_cloud(target, "target"), _as_cloud(source, "source")
+    target = _as_cloud(target, "target", like=source)
+    source = _as_cloud(source, "source", like=target)
     if isinstance(init, str):
         check_option(init, "init", INIT_MODES)
     _check_backend_name(backend)
@@ -287,9 +288,13 @@ def _check_backend_name(backend) -> None:
         check_option(backend, "backend", BACKENDS)
 
 
-def _as_cloud(x, name):
-    """A plain ``(N, 3)`` point array as a splat of isotropic Gaussians; anything else as is."""
-    return points_as_gaussians(x, name) if is_point_array(x) else x
+def _as_cloud(x, name, like=None):
+    """A plain ``(N, 3)`` point array as a splat of isotropic Gaussians (in the dtype of the
+    means of ``like`` when that is a splat, so a point array meets a splat in one dtype);
+    anything else as is."""
+    if not is_point_array(x):
+        return x
+    return points_as_gaussians(x, name, like.means.dtype if isinstance(like, Gaussians) else None)
 
 
 def _register(target, source, *, residuals, init, transform, backend="builtin", max_iters,
@@ -402,7 +407,8 @@ def merge(gaussians_list, ref=0, *, residuals=None, transform="sim3", init="glob
     if isinstance(init, str):
         check_option(init, "init", INIT_MODES)
     ref = int(ref) % len(gs)
-    gs = [_as_cloud(g, f"gaussians_list[{i}]") for i, g in enumerate(gs)]
+    gs[ref] = _as_cloud(gs[ref], f"gaussians_list[{ref}]")
+    gs = [_as_cloud(g, f"gaussians_list[{i}]", like=gs[ref]) for i, g in enumerate(gs)]
     for i, g in enumerate(gs):
         validate_gaussians(g, f"gaussians_list[{i}]")
     out = []
