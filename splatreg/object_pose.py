@@ -90,16 +90,14 @@ def _points_of(x, name: str) -> np.ndarray:
 
 
 def _as_splat(observation, name: str = "observation") -> Gaussians:
-    """A Gaussians target for ``register``: a Frame's point cloud (or a plain ``(N, 3)`` array)
-    becomes tiny isotropic Gaussians (:func:`splatreg.core.validation.points_as_gaussians`)."""
+    """A Gaussians target for ``register``: a Frame's point cloud becomes tiny isotropic
+    Gaussians (:func:`splatreg.core.validation.points_as_gaussians`)."""
     if isinstance(observation, Gaussians):
         return validate_gaussians(observation, name)
     if isinstance(observation, Frame):
         return points_as_gaussians(_points_of(observation, name), f"{name}.point_cloud")
-    if hasattr(observation, "shape"):
-        return points_as_gaussians(observation, name)
-    raise ValueError(f"{name}: expected a Gaussians, a Frame with a point_cloud or an (N, 3) "
-                     f"array, got {type(observation).__name__}")
+    raise ValueError(f"{name}: expected a Gaussians or a Frame with a point_cloud, "
+                     f"got {type(observation).__name__}")
 
 
 def _even(p: np.ndarray, m: int) -> np.ndarray:

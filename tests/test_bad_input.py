@@ -172,6 +172,8 @@ def test_point_arrays_register_and_merge(clouds):
     g = splatreg.core.validation.points_as_gaussians(target)
     s = np.asarray(g.scales)
     assert np.all(s == s[0, 0]) and s[0, 0] > 0  # isotropic, one radius from the spacing
+    as32 = splatreg.core.validation.points_as_gaussians(target.astype(np.float64), dtype=np.float32)
+    assert as32.means.dtype == np.float32 and as32.scales.dtype == np.float32
     with pytest.raises(ValueError, match=r"source: expected .*\(N, 3\) point array.*\(200, 2\)"):
         splatreg.register(target, target[:, :2], max_iters=ITERS)
 

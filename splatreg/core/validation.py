@@ -68,17 +68,18 @@ def point_spacing(p: np.ndarray, m: int = 1024) -> float:
     return float(np.median(d) * np.sqrt(len(q) / len(p)))
 
 
-def points_as_gaussians(points, name: str = "points") -> Gaussians:
+def points_as_gaussians(points, name: str = "points", dtype=None) -> Gaussians:
     """A splat of isotropic Gaussians at ``points`` (``(N, 3)``, N >= 1): radius half the
     median point spacing (a thousandth of the extent, or 1e-3, when the spacing is 0), identity
-    rotations, zero-logit opacities, no colours; the dtype of ``points``."""
+    rotations, zero-logit opacities, no colours; in ``dtype`` (default: that of ``points``)."""
     pts = validate_points(points, name, allow_empty=False)
     host = np.asarray(pts)
     sp = point_spacing(host)
     extent = float(np.ptp(host, axis=0).max())
     s = 0.5 * sp if sp > 0 else (1e-3 * extent if extent > 0 else 1e-3)
-    n, dt = host.shape[0], jnp.asarray(pts).dtype
-    return Gaussians(jnp.asarray(pts), jnp.tile(jnp.asarray([1, 0, 0, 0], dt), (n, 1)),
+    pts = jnp.asarray(pts) if dtype is None else jnp.asarray(pts, dtype)
+    n, dt = host.shape[0], pts.dtype
+    return Gaussians(pts, jnp.tile(jnp.asarray([1, 0, 0, 0], dt), (n, 1)),
                      jnp.full((n, 3), s, dt), jnp.zeros((n,), dt))
 
 
