@@ -44,11 +44,11 @@ from pathlib import Path
 
 __all__ = ["ENV_DIR", "ENV_MIN_COMPILE", "DEFAULT_MIN_COMPILE_SECS", "DEFAULT_MAX_BYTES",
            "cache_root", "machine_tag", "user_jax_cache_dir", "enable_compile_cache",
-           "enable_default", "active_cache_dir"]
+           "enable_default"]
 
 ENV_DIR = "SPLATREG_CACHE_DIR"
 ENV_MIN_COMPILE = "SPLATREG_CACHE_MIN_COMPILE_SECS"
-#: programs compiling faster than this are not written (a load costs about as much)
+#: programs compiling faster than this are not written (loading one saves next to nothing)
 DEFAULT_MIN_COMPILE_SECS = 0.1
 #: LRU bound of the folder; any bound also turns on JAX's inter-process lock
 DEFAULT_MAX_BYTES = 2 << 30
@@ -215,13 +215,3 @@ def enable_default() -> Path | None:
                       stacklevel=2)
         return None
 
-
-def active_cache_dir() -> str | None:
-    """The persistent cache folder JAX uses in this process (whoever configured it), or
-    ``None``."""
-    if _jax_cache_disabled():
-        return None
-    jax = sys.modules.get("jax")
-    if jax is not None:
-        return getattr(jax.config, _JAX_DIR) or None
-    return os.environ.get(_JAX_DIR.upper()) or None
