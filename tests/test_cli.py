@@ -198,4 +198,6 @@ def test_align_and_merge_commands(capsys, tmp_path):
     assert rc == 0 and json.loads(out)["n_out"] < 3000
     rc, _, err = run(capsys, "align", str(tmp_path / "t.ply"), str(tmp_path / "nope.ply"),
                      "-o", str(tmp_path / "x.ply"))
-    assert rc == 2 and err.count("\n") == 1 and "nope.ply" in err
+    lines = err.splitlines()  # the progress line ends (" failed"), then the error line
+    assert rc == 2 and len(lines) == 2 and lines[0].endswith(" failed")
+    assert lines[1].startswith("splatreg: error: ") and "nope.ply" in lines[1]
