@@ -29,11 +29,10 @@ class TiledICP(ICP):
     """:class:`~splatreg.residuals.ICP` whose correspondences come from
     :func:`splatreg._tiled_nn.tiled_nearest` (see the module docstring)."""
 
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+    def prepare(self, target, source, *, quality, transform, source_mask=None, sample=None):
         st: ICPState = super().prepare(target, source, quality=quality, transform=transform,
-                                       target_mask=target_mask, source_mask=source_mask)
-        tiles = tn.build_tiles(st.target_points, None if target_mask is None else
-                               jnp.asarray(target_mask, bool))
+                                       source_mask=source_mask, sample=sample)
+        tiles = tn.build_tiles(st.target_points, target.mask)
         n = st.source_points.shape[0]
         depth, size = tn.tile_layout(n, tn._QUERY_TILE)
         perm = tn.kd_order(st.source_points, st.source_mask, depth, size)

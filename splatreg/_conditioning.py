@@ -8,6 +8,12 @@ poses SE(3)).
 
 Point counts are padded up to a small ladder of bucket sizes with validity masks so two splats of
 19,812 and 20,377 Gaussians run one compiled program.
+
+:func:`condition_pair` conditions a pair once (every init and the solve read the same
+normalised copies); :meth:`Normalizer.caller_info` maps a solve's or an init's ``info`` back:
+lengths (``rmse``, ``score``, ``voxel``, ...) times ``L``, poses (``hypotheses``) through the
+conjugation, and the pose ``covariance`` / ``information`` through the tangent map of the
+conjugation. Costs stay the solver's (dimensionless: the normalised clouds' units).
 """
 
 from __future__ import annotations
@@ -22,8 +28,13 @@ import numpy as np
 
 from splatreg.core.types import Frame, Gaussians
 
-__all__ = ["Normalizer", "make_normalizer", "target_frame", "source_centroid", "bucket_size",
-           "pad_gaussians", "rescale_residual"]
+__all__ = ["Normalizer", "Conditioned", "condition_pair", "make_normalizer", "target_frame",
+           "source_centroid", "bucket_size", "pad_gaussians", "pad_cloud", "rescale_residual"]
+
+# info keys holding lengths (in the normalised frame while the solve runs) and poses
+_LENGTH_KEYS = frozenset({"rmse", "score", "runner_up_score", "hypothesis_scores", "voxel",
+                          "open3d_inlier_rmse"})
+_POSE_KEYS = frozenset({"hypotheses"})
 
 
 class Normalizer(NamedTuple):
@@ -44,7 +55,82 @@ class Normalizer(NamedTuple):
         return self.N(self.c_t) @ np.asarray(T, np.float64) @ np.linalg.inv(self.N(self.c_s))
 
     def from_normalized(self, Tn) -> np.ndarray:
+        """Pose between the normalised clouds -> pose in caller frames."""
         return np.linalg.inv(self.N(self.c_t)) @ np.asarray(Tn, np.float64) @ self.N(self.c_s)
+
+    def tangent_map(self, dof: int) -> np.ndarray:
+        """``A`` with ``delta = A delta_n``: a right perturbation ``Tn Exp(delta_n)`` of the
+        normalised pose is ``T Exp(delta)`` of the caller's. ``N_s^-1 Exp(delta_n) N_s`` keeps
+        ``omega`` and ``sigma`` and moves ``v`` to ``L v_n + c_s x omega_n - sigma_n c_s``."""
+        c = np.asarray(self.c_s, np.float64)
+        A = np.eye(dof)
+        A[:3, :3] *= self.L
+        A[:3, 3:6] = np.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]])
+        if dof == 7:
+            A[:3, 6] = -c
+        return A
+
+    def caller_info(self, info: dict) -> dict:
+        """``info`` with its lengths and poses (nested dicts and lists of dicts included) in the
+        caller's units and frames, and ``covariance`` / ``information`` with respect to the
+        caller-frame tangent (see the module docstring)."""
+        out = {}
+        for k, v in info.items():
+            if v is None:
+                out[k] = v
+            elif isinstance(v, dict):
+                out[k] = self.caller_info(v)
+            elif isinstance(v, list) and v and all(isinstance(e, dict) for e in v):
+                out[k] = [self.caller_info(e) for e in v]
+            elif k in _LENGTH_KEYS:
+                out[k] = _times(v, self.L)
+            elif k in _POSE_KEYS:
+                out[k] = np.stack([self.from_normalized(T) for T in np.asarray(v)])
+            elif k in ("covariance", "information"):
+                A = self.tangent_map(np.shape(v)[0])
+                out[k] = A @ v @ A.T if k == "covariance" else \
+                    np.linalg.solve(A.T, np.linalg.solve(A.T, np.asarray(v)).T)
+            else:
+                out[k] = v
+        return out
+
+
+def _times(v, L: float):
+    """A length (a number, an array, a tuple of numbers) times ``L``."""
+    if isinstance(v, tuple):
+        return tuple(_times(e, L) for e in v)
+    if isinstance(v, (bool, np.bool_)):
+        return v
+    return float(v) * L if np.ndim(v) == 0 else np.asarray(v, np.float64) * L
+
+
+class Conditioned(NamedTuple):
+    """A pair conditioned once: its :class:`Normalizer` and both clouds in the normalised
+    frames (unpadded; :func:`pad_cloud` pads one for the solve)."""
+
+    norm: Normalizer
+    target: object
+    source: object
+
+
+def condition_pair(target, source, frame=None) -> Conditioned:
+    """Centre and scale ``target`` and ``source`` once. ``frame``: ``(c_t, L, normalised
+    target)`` of a target conditioned ahead (a :class:`splatreg.Tracker`'s)."""
+    if frame is None:
+        c_t, L = target_frame(target)
+        tn = normalize(target, c_t, L)
+    else:
+        c_t, L, tn = frame
+    norm = Normalizer(c_t, source_centroid(source, c_t), L)
+    return Conditioned(norm, tn, normalize(source, norm.c_s, L))
+
+
+def pad_cloud(x):
+    """A normalised cloud bucket-padded for the solve: ``(padded, mask)`` for a Gaussians,
+    ``(x, None)`` otherwise."""
+    if isinstance(x, Gaussians):
+        return pad_gaussians(x, bucket_size(len(x)))
+    return x, None
 
 
 def _points(x) -> np.ndarray | None:
@@ -111,20 +197,29 @@ def pad_gaussians(g: Gaussians, size: int):
 
     Padding runs on the host so only the bucketed shape ever reaches a compiled function.
     """
+    padded, mask = pad_host(g, size, colors=True)
+    return jax.tree_util.tree_map(jnp.asarray, padded), jnp.asarray(mask)
+
+
+def pad_host(g: Gaussians, size: int, *, linear: bool = False, colors: bool = False):
+    """``g`` padded to ``size`` rows by repeating row 0, as numpy, and its validity mask;
+    geometry only (means, quats, scales, opacities) unless ``colors``; ``linear`` stores
+    log-scales as linear scales. ``extras`` are dropped."""
     n = len(g)
-    mask = np.zeros(size, bool)
-    mask[:n] = True
+    mask = np.arange(size) < n
+    idx = np.concatenate([np.arange(n), np.zeros(size - n, int)]) if size > n else None
 
     def pad(a):
         if a is None:
             return None
         a = np.asarray(a)
-        return jnp.asarray(np.concatenate([a, np.repeat(a[:1], size - n, axis=0)]) if size > n
-                           else a)
+        return a[idx] if idx is not None else a
 
-    padded = Gaussians(pad(g.means), pad(g.quats), pad(g.scales), pad(g.opacities),
-                       pad(g.colors), g.log_scales, None)
-    return padded, jnp.asarray(mask)
+    scales, log = pad(g.scales), g.log_scales
+    if linear and log:
+        scales, log = np.exp(scales), False
+    return Gaussians(pad(g.means), pad(g.quats), scales, pad(g.opacities),
+                     pad(g.colors) if colors else None, log, None), mask
 
 
 _LENGTH_FIELDS = {"ICP": ("max_correspondence_distance",), "SDF": ("sigma",)}

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg._feature_refine import Cloud
-from splatreg.core.types import Frame, Gaussians, validate_points
+from splatreg.residuals.target import host_points
 from splatreg.geometry.fpfh import fpfh_features
 from splatreg.geometry.normals import estimate_anchor_normals
 
@@ -43,15 +43,7 @@ class FeaturesUnavailable(RuntimeError):
 
 def _as_points(x, name: str) -> np.ndarray:
     """Gaussians (means) / Frame (point_cloud) / array / torch tensor -> validated host array."""
-    if isinstance(x, Gaussians):
-        x = x.means
-    elif isinstance(x, Frame):
-        if x.point_cloud is None:
-            raise ValueError(f"{name}: a Frame needs a point_cloud for feature registration")
-        x = x.point_cloud
-    elif hasattr(x, "detach") and hasattr(x, "cpu"):
-        x = x.detach().cpu().numpy()
-    pts = np.asarray(validate_points(x, name, allow_empty=False))
+    pts = np.asarray(host_points(x, name))
     if pts.shape[0] < 3:
         raise ValueError(f"{name}: need at least 3 points, got {pts.shape[0]}")
     return pts
@@ -149,8 +141,8 @@ def _radius_table(points, valid, radius):
     ``_FPFH_MAX_NN``) within ``radius``, nearest first (ties: lower index first), the point
     itself excluded; empty slots point at the row itself and are masked; padded rows are empty.
     The same table as :func:`splatreg.geometry.fpfh.radius_neighbours` up to that width's
-    padding. Concrete inputs: a host k-d tree query (:func:`_radius_table_host`, ~1.4x faster
-    than the device scan on CPU, tested equal to it, ties at the cap included); traced ones:
+    padding. Concrete inputs: a host k-d tree query (:func:`_radius_table_host`, tested equal
+    to the device scan, ties at the cap included); traced ones:
     the on-device brute force (:func:`_radius_table_device`). The two compute the squared
     distance each in its own code, so a neighbour within float rounding of the radius could
     be decided differently (never observed).

@@ -20,19 +20,13 @@ from splatreg.core.types import validate_transform
 from splatreg.core.validation import INIT_MODES, check_option, flag_degenerate
 from splatreg.core.validation import is_point_array, points_as_gaussians
 from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.steps import INITS, check_choice, exact_similarity, initial_pose, package
 from splatreg.torch_compat import torch_compat
 
 __all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_residuals"]
 
 log = logging.getLogger("splatreg")
 
-_INITS = ("fast", "global", "features", "robust", "learned")
-# init="fast": keypoint ICP steps on the RANSAC seed before the LM, by source size. An LM
-# iteration costs in proportion to the source rows; two keypoint steps (~10 ms) pay above
-# ~24k rows (the 30-40k bunny scans: 0.35 -> 0.27 s) and not below (the 20k grids: 16 ms
-# more for the same LM iterations).
-_SEED_POLISH_ITERS = 2
-_SEED_POLISH_ROWS = 24576
 # The default SDF term reads the anchors within 3 kernel radii among the 16-NN list of each
 # query's nearest anchor (SDF neighbours="graph"): O(N k) per iteration instead of O(N M), one
 # nearest-neighbour search per query. Beyond 3 sigma a kernel weight is < 1.2% of its peak.
@@ -65,11 +59,6 @@ def default_residuals(target: Gaussians, q: QualityConfig):
     return [ICP(point_to_plane=False, weight=1.0, n_points=q.n_points), sdf]
 
 
-def _check_choice(value, name, choices):
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
-
-
 def _shape_note(x) -> str:
     return f" of shape {tuple(x.shape)}" if hasattr(x, "shape") else ""
 
@@ -84,151 +73,69 @@ def _validate_pair(target, source, residuals, check_target=True):
                          f"{type(source).__name__}{_shape_note(source)}")
 
 
-def _initial_pose(init, target, source, transform, norm, q):
-    """Resolve ``init`` to a pose in the normalised frames, plus an info dict."""
-    if init is None:
-        return norm.to_normalized(np.eye(4)), {"init": "identity"}
-    if isinstance(init, str):
-        _check_choice(init, "init", _INITS)
-        return _string_init(init, target, source, transform, norm)
-    T0 = np.asarray(validate_transform(np.asarray(init, np.float64), "init"), np.float64)
-    return norm.to_normalized(T0), {"init": "matrix"}
-
-
-def _string_init(init, target, source, transform, norm):
-    tn = cond.normalize(target, norm.c_t, norm.L)
-    sn = cond.normalize(source, norm.c_s, norm.L)
-    if init == "global":
-        from splatreg.align import global_align
-
-        t0 = time.perf_counter()
-        T, info = global_align(tn, sn, transform=transform)
-        return np.asarray(T, np.float64), {"init": "global", "init_info": info,
-                                             "init_s": time.perf_counter() - t0}
-    return _feature_init(init, tn, sn, transform)
-
-
-def _feature_init(init, tn, sn, transform):
-    from splatreg import align_features as af  # core dependencies only: always importable
-    t0 = time.perf_counter()
-    if init == "fast":
-        try:
-            # the LM refines the seed next: 0 or 2 overlap-aware ICP steps on the keypoints
-            # instead of feature_align's 8 (same accuracy after the LM)
-            polish = _SEED_POLISH_ITERS if (_count(sn) or 0) > _SEED_POLISH_ROWS else 0
-            T, info = af.fast_init(tn, sn, transform=transform, polish_iters=polish)
-        except af.FeaturesUnavailable as e:  # documented fallback: "global", then identity
-            log.info("init='fast': features unavailable (%s); falling back to 'global'", e)
-            from splatreg.align import global_align
-
-            try:
-                T, info = global_align(tn, sn, transform=transform)
-                info = dict(info, fallback="global", fallback_reason=str(e))
-            except ValueError as e2:
-                log.info("init='fast': global fallback failed (%s); using identity", e2)
-                T, info = np.eye(4), {"fallback": "identity", "fallback_reason": f"{e}; {e2}"}
-    elif init == "features":
-        T, info = af.feature_align(tn, sn, transform=transform, mode="features")
-    elif init == "robust":
-        T, info = af.robust_or_identity(tn, sn, transform=transform)
-    else:
-        T, info = af.learned_feature_align(tn, sn, transform=transform)
-    return np.asarray(T, np.float64), {"init": init, "init_info": info,
-                                       "init_s": time.perf_counter() - t0}
-
-
-def _prepare_side(x, c, L):
-    """Normalised, bucket-padded copy of one cloud and its mask (``None`` unless Gaussians)."""
-    xn = cond.normalize(x, c, L)
-    if isinstance(xn, Gaussians):
-        return cond.pad_gaussians(xn, cond.bucket_size(len(xn)))
-    return xn, None
-
-
 class _TargetState:
-    """A target prepared once for many solves (:class:`Tracker`): its normalised, padded copy
-    (so residuals see the same objects every frame) and the cache of its prepared work."""
+    """A target conditioned once for many solves (:class:`Tracker`, or a solve whose target is
+    prepared in a thread): its normalised, bucket-padded copy and validity mask."""
 
     def __init__(self, target):
-        from splatreg.residuals.base import TargetCache
-
         self.c_t, self.L = cond.target_frame(target)
-        self.tn, self.tmask = _prepare_side(target, self.c_t, self.L)
-        self.cache = TargetCache()
+        self.normalized = cond.normalize(target, self.c_t, self.L)
+        self.tn, self.tmask = cond.pad_cloud(self.normalized)
+
+    def frame(self):
+        """``(c_t, L, normalised target)`` for :func:`~splatreg._conditioning.condition_pair`."""
+        return self.c_t, self.L, self.normalized
+
+    def prepare(self, residuals, q):
+        """The :class:`~splatreg.residuals.target.PreparedTarget` of the conditioned target for
+        ``residuals`` (what their solve's terms read of it)."""
+        from splatreg.residuals.target import prepare_target
+        from splatreg.solvers.base import target_needs
+
+        return prepare_target(self.tn, target_needs(residuals, q), target_mask=self.tmask)
 
 
 class _Prefetch:
-    """The target-side preparation of a solve (k-NN lists, index, normals: each residual's
-    ``prepare_target``) run in a background thread into a :class:`_TargetState`'s cache while
-    the caller computes the initial pose. The host k-NN search releases the GIL, so on a
-    machine with a spare core it costs almost nothing next to a feature / global init. A
-    failure here is dropped: the solve then prepares (and reports) it itself."""
+    """A solve's :class:`~splatreg.residuals.target.PreparedTarget` (k-NN lists, index, hop
+    graph, normals) built in a background thread while the caller computes the initial pose,
+    then handed over by :meth:`result`. The host k-NN search releases the GIL, so on a machine
+    with a spare core it costs almost nothing next to a feature / global init. A failure here
+    hands over ``None``: the solve then prepares (and reports) the target itself."""
 
     def __init__(self, tstate, residuals, q):
+        self._out = None
         self._thread = threading.Thread(target=self._run, args=(tstate, residuals, q),
                                         name="splatreg-target-prefetch", daemon=True)
         self._thread.start()
 
-    @staticmethod
-    def _run(tstate, residuals, q):
-        from splatreg.residuals.base import target_cache_scope
-
+    def _run(self, tstate, residuals, q):
         try:
-            with target_cache_scope(tstate.cache):
-                for r in residuals:
-                    ahead = getattr(r, "prepare_target", None)
-                    if ahead is not None:
-                        ahead(tstate.tn, quality=q, target_mask=tstate.tmask)
+            self._out = tstate.prepare(residuals, q)
         except Exception as e:  # noqa: BLE001 -- the solve prepares again and raises there
             log.debug("target prefetch failed (%s); the solve prepares the target itself", e)
 
-    def join(self):
+    def result(self):
+        """The prepared target, once the thread has finished (``None`` if it failed)."""
         self._thread.join()
+        return self._out
 
 
-def _solve(residuals, target, source, Tn0, norm, *, transform, backend, max_iters, q,
-           tstate=None, warm=False):
-    from splatreg.residuals.base import target_cache_scope
+def _solve(residuals, cp: cond.Conditioned, Tn0, *, transform, backend, max_iters, q,
+           tstate=None, prepared=None, warm=False):
+    """The LM between the conditioned clouds ``cp`` (bucket-padded here; a ``tstate``'s target
+    is padded already) from ``Tn0``; ``(pose, info)`` in the normalised frame."""
     from splatreg.solvers import solve
 
-    if tstate is None:
-        tn, tmask = _prepare_side(target, norm.c_t, norm.L)
-    else:
-        tn, tmask = tstate.tn, tstate.tmask
-    sn, smask = _prepare_side(source, norm.c_s, norm.L)
-    scaled = [cond.rescale_residual(r, norm) for r in residuals]
+    tn, tmask = cond.pad_cloud(cp.target) if tstate is None else (tstate.tn, tstate.tmask)
+    sn, smask = cond.pad_cloud(cp.source)
+    scaled = [cond.rescale_residual(r, cp.norm) for r in residuals]
     dt = jnp.asarray(tn.means if isinstance(tn, Gaussians) else np.zeros(1, np.float32)).dtype
     # from a cold start the builtin LM first solves on a strided source sample (coarse to fine)
     options = {"coarse": "auto"} if backend == "builtin" and not warm else {}
-    with target_cache_scope(None if tstate is None else tstate.cache):
-        Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform,
-                         backend=backend, max_iters=max_iters, quality=q, target_mask=tmask,
-                         source_mask=smask, **options)
+    Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform,
+                     backend=backend, max_iters=max_iters, quality=q, target_mask=tmask,
+                     source_mask=smask, prepared_target=prepared, **options)
     return np.asarray(Tn, np.float64), info
-
-
-def _package(T, info, norm, transform, q, extra):
-    s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
-    T = _exact_similarity(T, s)
-    info = dict(info)
-    for key in ("rmse",):
-        if info.get(key) is not None:
-            info[key] = float(info[key]) * norm.L
-    info.update(extra)
-    info["quality"] = q.label
-    info["transform"] = transform
-    info["scale"] = s
-    return RegisterResult(T=T, scale=s, converged=bool(info.get("converged", False)), info=info)
-
-
-def _exact_similarity(T, s: float):
-    """Re-project the linear part onto ``s * SO(3)`` (removes float32 solve round-off, so the
-    result is an exact rotation / similarity in float64)."""
-    T = np.array(T, np.float64)
-    U, _, Vt = np.linalg.svd(T[:3, :3] / s)
-    T[:3, :3] = s * (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt)
-    T[3] = [0.0, 0.0, 0.0, 1.0]
-    return T
 
 
 @torch_compat
@@ -298,13 +205,15 @@ def _as_cloud(x, name, like=None):
 
 
 def _register(target, source, *, residuals, init, transform, backend="builtin", max_iters,
-              quality, refine=None, refine_kwargs=None, tstate=None, warm=False):
+              quality, refine=None, refine_kwargs=None, tstate=None, prepared=None, warm=False):
     """:func:`register`; ``tstate`` (a :class:`_TargetState`, target already validated) reuses
-    a prepared target, ``warm`` marks a warm start (no coarse stage)."""
+    a conditioned target and ``prepared`` its
+    :class:`~splatreg.residuals.target.PreparedTarget`; ``warm`` marks a warm start (no coarse
+    stage)."""
     t0 = time.perf_counter()
-    _check_choice(transform, "transform", ("se3", "sim3"))
+    check_choice(transform, "transform", ("se3", "sim3"))
     if refine is not None:
-        _check_choice(refine, "refine", ("photometric",))
+        check_choice(refine, "refine", ("photometric",))
         from splatreg.residuals.photometric import validate_refine_inputs
 
         validate_refine_inputs(target, source, refine_kwargs)  # fail before the solve
@@ -314,29 +223,27 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     direct = (isinstance(init, str) and init in ("features", "robust", "learned")
               and residuals is None)
     # a solve after a string init: its target preparation runs in a thread during the init
-    ahead = tstate is None and not direct and isinstance(init, str) and init in _INITS
+    ahead = tstate is None and not direct and isinstance(init, str) and init in INITS
     if ahead:
         tstate = _TargetState(target)
-    if tstate is None:
-        norm = cond.make_normalizer(target, source)
-    else:
-        norm = cond.Normalizer(tstate.c_t, cond.source_centroid(source, tstate.c_t), tstate.L)
+    cp = cond.condition_pair(target, source, None if tstate is None else tstate.frame())
+    norm = cp.norm
     res_list = None if direct else (
         residuals if residuals is not None else default_residuals(target, q))
     prefetch = _Prefetch(tstate, [cond.rescale_residual(r, norm) for r in res_list], q) \
         if ahead else None
     try:
-        Tn0, extra = _initial_pose(init, target, source, transform, norm, q)
+        Tn0, extra = initial_pose(init, cp, transform)
     finally:
         if prefetch is not None:
-            prefetch.join()
+            prepared = prefetch.result()
     if direct:
-        res = _package(norm.from_normalized(Tn0), _direct_info(extra), norm, transform, q, extra)
+        res = package(Tn0, _direct_info(extra), norm, transform, q, extra)
     else:
-        Tn, info = _solve(res_list, target, source, Tn0, norm, transform=transform,
+        Tn, info = _solve(res_list, cp, Tn0, transform=transform,
                           backend=backend, max_iters=max_iters, q=q, tstate=tstate,
-                          warm=warm or _feature_seed(extra))
-        res = _package(norm.from_normalized(Tn), info, norm, transform, q, extra)
+                          prepared=prepared, warm=warm or _feature_seed(extra))
+        res = package(Tn, info, norm, transform, q, extra)
     if refine is not None:
         res = _refine(res, target, source, transform, q, refine_kwargs)
     res.info["timings"] = dict(res.info.get("timings", {}), register_s=time.perf_counter() - t0)
@@ -370,7 +277,7 @@ def _refine(res, target, source, transform, q, refine_kwargs):
     T = np.asarray(T, np.float64)
     info = dict(res.info, refine=rinfo)
     s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
-    return RegisterResult(T=_exact_similarity(T, s), scale=s, converged=res.converged, info=info)
+    return RegisterResult(T=exact_similarity(T, s), scale=s, converged=res.converged, info=info)
 
 
 def _count(x):
@@ -401,7 +308,7 @@ def merge(gaussians_list, ref=0, *, residuals=None, transform="sim3", init="glob
         raise ValueError("gaussians_list: empty; merge needs at least one splat")
     if not isinstance(ref, (int, np.integer)) or not -len(gs) <= ref < len(gs):
         raise ValueError(f"ref: index {ref!r} out of range for {len(gs)} splats")
-    _check_choice(dedupe_method, "dedupe_method", ("voxel", "knn"))
+    check_choice(dedupe_method, "dedupe_method", ("voxel", "knn"))
     check_option(dedupe, "dedupe", (True, False))
     check_option(transform, "transform", ("se3", "sim3"))
     if isinstance(init, str):
@@ -443,8 +350,9 @@ class Tracker:
     """Stateful pose tracker: fixed target + residuals, warm-started across frames.
 
     Each :meth:`track` seeds the LM with the previous pose. The target is normalised, padded
-    and prepared once: its spatial index, normals and neighbour lists are built on the first
-    frame and reused by every later one (``tracker.target_cache`` counts the hits). JAX note:
+    and prepared once: its :class:`~splatreg.residuals.target.PreparedTarget` (spatial index,
+    normals, neighbour lists) is built on the first frame and handed to every later frame's
+    solve (``tracker.prepared_target``). JAX note:
     the tracker holds Python state (the last pose, the prepared target); the per-frame solve
     itself is the same pure compiled function :func:`register` uses, so frames of similar size
     reuse one compiled program.
@@ -452,7 +360,7 @@ class Tracker:
 
     def __init__(self, target, residuals, *, transform="se3", max_iters=None, init=None,
                  quality="full"):
-        _check_choice(transform, "transform", ("se3", "sim3"))
+        check_choice(transform, "transform", ("se3", "sim3"))
         if residuals is None or len(list(residuals)) == 0:
             raise ValueError("residuals: Tracker needs a non-empty residual list")
         if isinstance(target, Gaussians):
@@ -466,11 +374,13 @@ class Tracker:
         self._init = None if init is None else np.asarray(validate_transform(np.asarray(init, np.float64), "init"))
         self._pose = None
         self._tstate = _TargetState(target)
+        self._prepared = None
 
     @property
-    def target_cache(self):
-        """The :class:`~splatreg.residuals.base.TargetCache` of the prepared target."""
-        return self._tstate.cache
+    def prepared_target(self):
+        """The :class:`~splatreg.residuals.target.PreparedTarget` every frame's solve reads
+        (``None`` before the first :meth:`track`)."""
+        return self._prepared
 
     @property
     def pose(self):
@@ -485,9 +395,12 @@ class Tracker:
     def track(self, source_or_frame):
         """Estimate the pose of a new source (Gaussians or Frame), warm-started."""
         start = self._pose if self._pose is not None else self._init
+        if self._prepared is None:
+            self._prepared = self._tstate.prepare(self.residuals, self.quality)
         res = _register(self.target, source_or_frame, residuals=self.residuals, init=start,
                         transform=self.transform, max_iters=self.max_iters, quality=self.quality,
-                        tstate=self._tstate, warm=self._pose is not None)
+                        tstate=self._tstate, prepared=self._prepared,
+                        warm=self._pose is not None)
         self._pose = np.asarray(res.T)
         return res
 

@@ -45,6 +45,7 @@ from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.solvers import lm as _lm
 from splatreg.solvers.base import Objective, prepare_objective, prepared_dtype
 from splatreg.solvers.lm import LMParams, LMResult, _check_max_iters, lm_info, lm_params, lm_solve
+from splatreg.steps import check_choice, initial_pose, package
 
 __all__ = ["register_batch", "register_batch_fn", "lm_solve_batch", "stack_objectives",
            "unstack", "shard_batch", "pairs_mesh"]
@@ -276,16 +277,16 @@ def _resolve_devices(devices):
     return devices
 
 
-def _normalizers(targets, sources, residuals):
-    """Each pair's own normaliser (as :func:`splatreg.register`), or one shared length (the
-    median of the pairs' ``L``) when the pairs' rescaled residual configs would differ (a
+def _conditioned(targets, sources, residuals):
+    """Each pair conditioned as :func:`splatreg.register` does it, or with one shared length
+    (the median of the pairs' ``L``) when the pairs' rescaled residual configs would differ (a
     residual's length fields are static configuration; one program needs one config)."""
-    norms = [cond.make_normalizer(t, s) for t, s in zip(targets, sources)]
-    configs = {_config_key(residuals, n) for n in norms}
-    if len(configs) <= 1:
-        return norms, False
-    L = float(np.median([n.L for n in norms]))
-    return [cond.Normalizer(n.c_t, n.c_s, L) for n in norms], True
+    cps = [cond.condition_pair(t, s) for t, s in zip(targets, sources)]
+    if len({_config_key(residuals, cp.norm) for cp in cps}) <= 1:
+        return cps, False
+    L = float(np.median([cp.norm.L for cp in cps]))
+    return [cond.condition_pair(t, s, (cp.norm.c_t, L, cond.normalize(t, cp.norm.c_t, L)))
+            for t, s, cp in zip(targets, sources, cps)], True
 
 
 def _config_key(residuals, norm):
@@ -295,91 +296,56 @@ def _config_key(residuals, norm):
     return treedef, tuple(repr(v) for v in leaves if not eqx.is_array(v))
 
 
-def _initial_poses(init, targets, sources, norms, transform):
-    B = len(targets)
-    if init is None:
-        return [n.to_normalized(np.eye(4)) for n in norms], [{"init": "identity"}] * B
-    if isinstance(init, str):
-        if init not in _BATCH_INITS:
-            raise ValueError(f"init: expected None, a (B, 4, 4) array or 'global', got {init!r}")
-        from splatreg.align import global_align
-
-        out, extra = [], []
-        for t, s, n in zip(targets, sources, norms):  # one compiled sweep, looped per pair
-            t0 = time.perf_counter()
-            T, info = global_align(cond.normalize(t, n.c_t, n.L), cond.normalize(s, n.c_s, n.L),
-                                   transform=transform)
-            out.append(np.asarray(T, np.float64))
-            extra.append({"init": "global", "init_info": info,
-                          "init_s": time.perf_counter() - t0})
-        return out, extra
+def _initial_poses(init, cps, transform):
+    """Each pair's :func:`splatreg.steps.initial_pose` (``"global"``: one compiled sweep,
+    looped per pair); ``init`` may also be a ``(B, 4, 4)`` array of poses."""
+    B = len(cps)
+    if isinstance(init, str) and init not in _BATCH_INITS:
+        raise ValueError(f"init: expected None, a (B, 4, 4) array or 'global', got {init!r}")
+    if init is None or isinstance(init, str):
+        out = [initial_pose(init, cp, transform) for cp in cps]
+        return [T for T, _ in out], [e for _, e in out]
     T0 = np.asarray(validate_transform(np.asarray(init, np.float64), "init"), np.float64)
     if T0.shape != (B, 4, 4):
         raise ValueError(f"init: expected shape ({B}, 4, 4) for {B} pairs, got {T0.shape}")
-    return [n.to_normalized(T) for n, T in zip(norms, T0)], [{"init": "matrix"}] * B
+    out = [initial_pose(T, cp, transform) for cp, T in zip(cps, T0)]
+    return [T for T, _ in out], [e for _, e in out]
 
 
-def _stack_pairs(targets, sources, norms, extra: int):
-    """Normalised copies padded to the batch's largest buckets (host numpy, geometry fields
+def _stack_pairs(cps, extra: int):
+    """The conditioned clouds padded to the batch's largest buckets (host numpy, geometry fields
     only), plus ``extra`` repeats of pair 0 so the batch divides across the devices."""
-    nt = max(cond.bucket_size(len(t)) for t in targets)
-    ns = max(cond.bucket_size(len(s)) for s in sources)
-    tg, sg, tm, sm = [], [], [], []
+    nt = max(cond.bucket_size(len(cp.target)) for cp in cps)
+    ns = max(cond.bucket_size(len(cp.source)) for cp in cps)
     # one scale convention per side (a static field): linear when the batch mixes them
-    lin_t = len({t.log_scales for t in targets}) > 1
-    lin_s = len({s.log_scales for s in sources}) > 1
-    for t, s, n in zip(targets, sources, norms):
-        for g, c, size, gs, ms, lin in ((t, n.c_t, nt, tg, tm, lin_t),
-                                        (s, n.c_s, ns, sg, sm, lin_s)):
-            padded, mask = _pad_host(cond.normalize(g, c, n.L), size, lin)
-            gs.append(padded)
-            ms.append(mask)
-    tg, sg, tm, sm = (xs + xs[:1] * extra for xs in (tg, sg, tm, sm))
+    lin_t = len({cp.target.log_scales for cp in cps}) > 1
+    lin_s = len({cp.source.log_scales for cp in cps}) > 1
+    tg, tm = zip(*(cond.pad_host(cp.target, nt, linear=lin_t) for cp in cps))
+    sg, sm = zip(*(cond.pad_host(cp.source, ns, linear=lin_s) for cp in cps))
+    tg, sg, tm, sm = (list(xs) + list(xs[:1]) * extra for xs in (tg, sg, tm, sm))
     stack = lambda gs: jax.tree_util.tree_map(lambda *v: np.stack(v), *gs)  # noqa: E731
     return stack(tg), stack(sg), np.stack(tm), np.stack(sm)
 
 
-def _pad_host(g: Gaussians, size: int, linear: bool = False):
-    """``g``'s geometry (means, quats, scales, opacities) padded to ``size`` rows by repeating
-    row 0, as numpy, and the validity mask (what :func:`splatreg._conditioning.pad_gaussians`
-    does, without the device transfer); ``linear`` stores log-scales as linear scales."""
-    n = len(g)
-    idx = np.concatenate([np.arange(n), np.zeros(size - n, int)])
-    mask = np.arange(size) < n
-    pad = lambda a: np.asarray(a)[idx]  # noqa: E731
-    scales, log = pad(g.scales), g.log_scales
-    if linear and log:
-        scales, log = np.exp(scales), False
-    return Gaussians(means=pad(g.means), quats=pad(g.quats), scales=scales,
-                     opacities=pad(g.opacities), colors=None, log_scales=log,
-                     extras=None), mask
-
-
 _HOST_ONLY = (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
               jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError)
-_HOST_PREPARED: set = set()  # residual configs whose prepare needs concrete values
 
 
-def _remember_host_only(key) -> bool:
-    try:
-        return key in _HOST_PREPARED
-    except TypeError:  # an unhashable user config: just try
-        return False
+def _traced_prepare(res_static) -> bool:
+    """Whether every residual's ``prepare`` works on traced inputs (its ``traced_prepare``)."""
+    return all(getattr(r, "traced_prepare", True) for r in res_static)
 
 
 def _solve_batch(res_static, q, transform, iters, params, data, mesh):
     """The compiled, mapped, sharded solve; host-prepared objectives when a residual's
-    ``prepare`` cannot be traced. Returns ``(stacked LMResult, path)``."""
-    key = (res_static, q, transform)
-    if not _remember_host_only(key):
+    ``prepare`` cannot be traced (it says so, or tracing it fails). Returns
+    ``(stacked LMResult, path)``."""
+    if _traced_prepare(res_static):
         try:
             return _solve_arrays_jit(res_static, q, transform, iters, params, data,
                                      mesh), "traced"
         except _HOST_ONLY:
-            try:
-                _HOST_PREPARED.add(key)
-            except TypeError:
-                pass
+            pass
     res_dyn, tg, sg, tm, sm, T0s = data
     objs = [prepare_objective(eqx.combine(unstack(res_dyn, i), res_static), unstack(tg, i),
                               unstack(sg, i), transform=transform, quality=q,
@@ -441,11 +407,11 @@ def register_batch(targets, sources, *, residuals=None, init=None, transform="se
         ValueError: empty or unequal-length inputs, a non-Gaussians entry, bad ``transform``,
             ``init``, ``backend``, ``max_iters``, ``devices`` or ``search``.
     """
-    from splatreg.api import _check_choice, _package, default_residuals
+    from splatreg.api import default_residuals
 
     t0 = time.perf_counter()
-    _check_choice(transform, "transform", ("se3", "sim3"))
-    _check_choice(backend, "backend", ("builtin",))
+    check_choice(transform, "transform", ("se3", "sim3"))
+    check_choice(backend, "backend", ("builtin",))
     _check_search(search)
     targets, sources = _check_pairs(targets, sources)
     devs = _resolve_devices(devices)
@@ -453,10 +419,11 @@ def register_batch(targets, sources, *, residuals=None, init=None, transform="se
         quality, target_anchors=max(map(len, targets)), source_anchors=max(map(len, sources)))
     iters = _check_max_iters(max_iters, q.max_iters)
     res_list = list(residuals) if residuals is not None else default_residuals(targets[0], q)
-    norms, shared = _normalizers(targets, sources, res_list)
-    Tn0, extras = _initial_poses(init, targets, sources, norms, transform)
+    cps, shared = _conditioned(targets, sources, res_list)
+    norms = [cp.norm for cp in cps]
+    Tn0, extras = _initial_poses(init, cps, transform)
     B, extra = len(targets), (-len(targets)) % len(devs)
-    tg, sg, tm, sm = _stack_pairs(targets, sources, norms, extra)
+    tg, sg, tm, sm = _stack_pairs(cps, extra)
     dtype = jnp.asarray(tg.means[:1]).dtype
     T0s = np.stack(Tn0 + Tn0[:1] * extra).astype(dtype)
     scaled = [tuple(cond.rescale_residual(r, n) for r in res_list) for n in norms]
@@ -476,8 +443,8 @@ def register_batch(targets, sources, *, residuals=None, init=None, transform="se
     for i in range(B):
         info = lm_info(unstack(out, i), report, quality_label=q.label, timings=dict(timings),
                        backend="builtin", extra={"shared_length": shared})
-        results.append(_package(norms[i].from_normalized(np.asarray(out.T[i], np.float64)),
-                                info, norms[i], transform, q, extras[i]))
+        results.append(package(np.asarray(out.T[i], np.float64), info, norms[i], transform, q,
+                               extras[i]))
     total = time.perf_counter() - t0
     for r in results:
         r.info["timings"]["register_s"] = total

@@ -14,7 +14,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.quality import QualityConfig
-from splatreg.residuals.base import Residual, _linearize_jit, _rows_jit, dof_of
+from splatreg.residuals.base import Residual, _linearize_jit, _rows_jit, dof_of, prepare_state
 
 __all__ = ["assert_residual_jacobian"]
 
@@ -54,7 +54,7 @@ def assert_residual_jacobian(residual, T, target, source, *, atol=1e-4, eps=1e-6
     if not (eps > 0 and atol >= 0):
         raise ValueError(f"eps must be > 0 and atol >= 0, got eps={eps!r}, atol={atol!r}")
     dof = dof_of(transform)
-    state = residual.prepare(target, source, quality=QualityConfig(), transform=transform)
+    state = prepare_state(residual, target, source, quality=QualityConfig(), transform=transform)
     T = jnp.asarray(T)
     rows, J = _linearize_jit(residual, T, state, transform)
     rows_at = lambda T, s: _rows_jit(residual, T, s)  # noqa: E731

@@ -259,8 +259,8 @@ def test_stack_pairs_pads_to_batch_buckets_and_unifies_scale_convention():
     big, _, _ = syn.make_pair("asymmetric", 150, seed=1)
     flip = t.replace(scales=np.exp(np.asarray(t.scales)), log_scales=False) if t.log_scales \
         else t.replace(scales=np.log(np.asarray(t.scales)), log_scales=True)
-    norms = [cond.make_normalizer(a, s) for a in (t, flip, big)]
-    tg, sg, tm, sm = _stack_pairs([t, flip, big], [s, s, s], norms, extra=1)
+    cps = [cond.condition_pair(a, s) for a in (t, flip, big)]
+    tg, sg, tm, sm = _stack_pairs(cps, extra=1)
     assert tg.means.shape == (4, cond.bucket_size(150), 3) and tm.shape == tg.means.shape[:2]
     assert tm.sum(1).tolist() == [100, 100, 150, 100]  # the extra pair repeats pair 0
     assert tg.log_scales is False  # mixed conventions: linear scales for every pair

@@ -14,6 +14,7 @@ import splatreg
 from splatreg.cameras import camera_ring, look_at, pinhole_intrinsics, source_cameras
 from splatreg.core.types import Gaussians
 from splatreg.residuals import photometric as ph
+from splatreg.residuals.base import prepare_state
 from splatreg.residuals.image_ops import dssim_map, fit_exposure, gaussian_blur
 from splatreg.synthetic import make_pair, pose_error
 from splatreg.synthetic.primitives import rotation_matrix
@@ -198,7 +199,7 @@ def test_jacobian_matches_central_differences(transform):
     target = _blob_splat()
     source = _moved(target, _T([1, 0, 1], 4.0, [0.03, 0.01, 0.0], 1.05))
     res = ph.Photometric(n_views=2, width=16, height=16, render_fn=blob_render, dssim_weight=0.3)
-    state = res.prepare(target, source)
+    state = prepare_state(res, target, source, quality=None, transform="se3")
     state = eqx.tree_at(lambda st: st.sigma, state, jnp.asarray(1.0))
     T = jnp.asarray(_T([0, 1, 0], 2.0, [0.01, 0.02, -0.01], 1.02))
     dof = 6 if transform == "se3" else 7
@@ -220,7 +221,7 @@ def test_jac_mode_vmap_equals_fwd():
     for mode in ("fwd", "vmap"):
         res = ph.Photometric(n_views=2, width=16, height=16, render_fn=blob_render,
                              dssim_weight=0.3, jac_mode=mode)
-        state = res.prepare(target, source)
+        state = prepare_state(res, target, source, quality=None, transform="se3")
         Js.append(eqx.filter_jit(lambda r, st: r.linearize(T, st, "sim3")[1])(res, state))
     np.testing.assert_allclose(np.asarray(Js[1]), np.asarray(Js[0]), rtol=1e-9, atol=1e-12)
 

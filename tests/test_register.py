@@ -267,7 +267,7 @@ def test_merge_registers_fuses_and_dedupes():
 
 def test_tracker_warm_starts_and_resets(monkeypatch):
     from splatreg import spatial_index as si_mod
-    from splatreg.residuals import icp as icp_mod
+    from splatreg.residuals import target as target_mod
 
     calls = {"index": 0, "normals": 0}
 
@@ -277,10 +277,11 @@ def test_tracker_warm_starts_and_resets(monkeypatch):
             return fn(*a, **kw)
         return wrapped
 
-    # the residuals build the target's index through either constructor (residuals.base)
+    # the prepared target builds its index through either constructor (residuals.target)
     for ctor in ("build_index", "index_with_spacing"):
         monkeypatch.setattr(si_mod, ctor, counting("index", getattr(si_mod, ctor)))
-    monkeypatch.setattr(icp_mod, "anchor_normals", counting("normals", icp_mod.anchor_normals))
+    monkeypatch.setattr(target_mod, "anchor_normals",
+                        counting("normals", target_mod.anchor_normals))
     target = syn.asymmetric_object(N, seed=12)
     tr = Tracker(target, [ICP(point_to_plane=True)], max_iters=20)
     assert tr.pose is None
@@ -294,10 +295,13 @@ def test_tracker_warm_starts_and_resets(monkeypatch):
         prev = tr.pose
         res = tr.track(src)
         assert syn.pose_error(np.asarray(res.T), T)["rot_deg"] < 0.5
+        if k == 0:
+            prepared = tr.prepared_target
+        assert tr.prepared_target is prepared  # built once, handed to every frame's solve
     # the target's index and normals were built on the first frame only, and reusing them
     # changes nothing: the last frame equals a fresh register from the same start
     assert calls == {"index": 1, "normals": 1}, calls
-    assert tr.target_cache.hits >= 4  # index + normals on frames 2 and 3 (and the point checks)
+    assert prepared.index is not None and (16, "centroid") in prepared.normals
     fresh = register(target, src, residuals=[ICP(point_to_plane=True)], init=prev, max_iters=20)
     assert calls == {"index": 2, "normals": 2}
     np.testing.assert_allclose(np.asarray(res.T), np.asarray(fresh.T), atol=1e-6)
@@ -316,10 +320,10 @@ def test_track_fast_path():
 
 def test_string_init_prepares_the_target_ahead_without_changing_the_result(monkeypatch):
     """After a string init the solve's target preparation (k-NN lists, index, normals) runs in
-    a thread during the init; the solve then only hits the cache, and the pose is the one a
-    solve preparing the target itself returns (bit for bit)."""
+    a thread during the init and is handed to the solve, and the pose is the one a solve
+    preparing the target itself returns (bit for bit)."""
     from splatreg import api
-    from splatreg.residuals import base
+    from splatreg.residuals import target as base
 
     target, source, _ = syn.make_pair("asymmetric", N, rotation_deg=40.0, noise=0.001, seed=8)
     calls = []
@@ -327,8 +331,8 @@ def test_string_init_prepares_the_target_ahead_without_changing_the_result(monke
     monkeypatch.setattr(base, "anchor_knn", lambda *a, **k: calls.append(1) or real(*a, **k))
     kw = dict(init="fast", residuals=[ICP(point_to_plane=True)])
     ahead = register(target, source, **kw)
-    assert len(calls) == 1  # once, in the prefetch thread; the solve was served from the cache
-    monkeypatch.setattr(api._Prefetch, "_run", staticmethod(lambda *a: None))  # no prefetch
+    assert len(calls) == 1  # once, in the prefetch thread; the solve was handed its result
+    monkeypatch.setattr(api._Prefetch, "_run", lambda self, *a: None)  # no prefetch
     itself = register(target, source, **kw)
     assert len(calls) == 2  # the solve prepared the target itself
     np.testing.assert_array_equal(ahead.T, itself.T)
@@ -336,7 +340,7 @@ def test_string_init_prepares_the_target_ahead_without_changing_the_result(monke
     monkeypatch.undo()
     # a failing prefetch is dropped: the solve prepares (and reports) the target itself
     first = []
-    real_ahead = ICP.prepare_target
+    real_ahead = api._TargetState.prepare
 
     def fails_once(self, *a, **k):
         if not first:
@@ -344,7 +348,7 @@ def test_string_init_prepares_the_target_ahead_without_changing_the_result(monke
             raise RuntimeError("prefetch failure")
         return real_ahead(self, *a, **k)
 
-    monkeypatch.setattr(ICP, "prepare_target", fails_once)
+    monkeypatch.setattr(api._TargetState, "prepare", fails_once)
     np.testing.assert_array_equal(register(target, source, **kw).T, itself.T)
     assert first == [1]
 

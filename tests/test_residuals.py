@@ -11,7 +11,8 @@ from splatreg.core import lie
 from splatreg.quality import QualityConfig
 from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior, Residual
 from splatreg.residuals.base import (
-    _rows_jit, map_rows, plane_jacobian, point_jacobian, resolve_robust, sample_rows,
+    _rows_jit, map_rows, plane_jacobian, point_jacobian, prepare_state, resolve_robust,
+    sample_rows,
 )
 from splatreg.testing import assert_residual_jacobian
 
@@ -135,7 +136,7 @@ def test_icp_rejection_trim_floor_and_overlap(pair):
     src[:50] += np.array([10.0, 0, 0])  # far from the target
     src[50:150] += np.array([0.0, 0.0, 0.01])  # slightly off: the worse half of the close ones
     res = ICP(max_correspondence_distance=0.5, trim=0.5)
-    st = res.prepare(tgt, src, quality=Q, transform="se3")
+    st = prepare_state(res, tgt, src, quality=Q, transform="se3")
     rows = _rows(res, st)
     keep = np.asarray(rows.mask)
     assert int(rows.n_floor) == 50 and float(rows.floor_value) == 0.5  # beyond the cap
@@ -153,8 +154,8 @@ def test_icp_padded_target_rows_never_win(pair):
     padded = np.concatenate([tgt, src])  # padding exactly on the queries
     mask = np.r_[np.ones(len(tgt), bool), np.zeros(len(src), bool)]
     res = ICP()
-    a = _rows(res, res.prepare(tgt, src, quality=Q, transform="se3"))
-    b = _rows(res, res.prepare(padded, src, quality=Q, transform="se3", target_mask=mask))
+    a = _rows(res, prepare_state(res, tgt, src, quality=Q, transform="se3"))
+    b = _rows(res, prepare_state(res, padded, src, quality=Q, transform="se3", target_mask=mask))
     np.testing.assert_allclose(a.r, b.r, atol=1e-12)
     assert float(jnp.min(jnp.abs(b.r))) < 0.02 and float(jnp.max(jnp.abs(b.r))) > 0
 
@@ -207,7 +208,7 @@ def test_sdf_graph_neighbours_match_the_exact_top_k_on_the_surface():
     graph = SDF(trunc_sigmas=3.0, knn=16, neighbours="graph")
     on = probe.points + 1e-4 * probe.normals
     a, b = exact.residual(jnp.eye(4), target, on), graph.residual(jnp.eye(4), target, on)
-    sigma = float(exact.prepare(target, on, quality=Q, transform="se3").sigma)
+    sigma = float(prepare_state(exact, target, on, quality=Q, transform="se3").sigma)
     assert float(jnp.median(jnp.abs(a - b))) < 0.02 * sigma  # rim anchors differ (~0.6 %)
     h = 0.01
     out = graph.residual(jnp.eye(4), target, probe.points + h * probe.normals)
@@ -215,23 +216,58 @@ def test_sdf_graph_neighbours_match_the_exact_top_k_on_the_surface():
 
 
 def test_prepared_target_work_is_shared_between_terms(pair):
-    from splatreg.residuals.base import TargetCache, target_cache_scope
+    from splatreg.residuals.target import PreparedTarget
     from splatreg.solvers import prepare_objective
+    from splatreg.solvers.base import target_needs
 
     target, source = pair
     res = [ICP(point_to_plane=True), SDF(trunc_sigmas=3.0, neighbours="graph")]
-    obj, _ = prepare_objective(res, target, source)
+    obj, q = prepare_objective(res, target, source)
     assert obj.states[0].index is obj.states[1].index  # one index, built once
-    assert obj.states[0].source_points is obj.states[1].source_points
-    cache = TargetCache()
-    with target_cache_scope(cache):
-        again, _ = prepare_objective(res, target, source)
-        kept, hits = len(cache), cache.hits
-        third, _ = prepare_objective(res, target, source)
-    assert kept >= 3 and len(cache) == kept and cache.hits >= hits + kept  # nothing rebuilt
+    assert obj.states[0].hop is obj.states[1].hop  # one hop graph
+    assert obj.states[0].source_points is obj.states[1].source_points  # one sample
+    assert [s.members for s in obj.searches] == [(0, 1)]  # one shared correspondence search
+    # a target prepared ahead (a Tracker's, a prefetch's) is what every term reads
+    prepared = splatreg_prepare(target, target_needs(res, q))
+    assert isinstance(prepared, PreparedTarget)
+    again, _ = prepare_objective(res, target, source, prepared_target=prepared)
+    third, _ = prepare_objective(res, target, source, prepared_target=prepared)
+    assert again.states[0].index is prepared.index is third.states[1].index
     assert third.states[1].graph is again.states[1].graph
     np.testing.assert_array_equal(np.asarray(obj.states[0].target_normals),
                                   np.asarray(third.states[0].target_normals))
+    # one prepared for less than the residuals read is refused, naming what is missing
+    with pytest.raises(ValueError, match="prepared_target"):
+        prepare_objective(res, target, source,
+                          prepared_target=splatreg_prepare(target, target_needs([ICP()], q)))
+
+
+def test_a_user_term_sees_the_prepared_target_the_builtins_see(pair):
+    from splatreg.solvers import prepare_objective
+
+    seen = []
+
+    class Spy(Residual):
+        def residual(self, T, target, source):
+            return jnp.zeros((1, 1))
+
+        def dim(self):
+            return 1
+
+        def prepare(self, target, source, *, quality, transform, source_mask=None):
+            seen.append(target)
+            return super().prepare(target, source, quality=quality, transform=transform)
+
+    target, source = pair
+    obj, _ = prepare_objective([ICP(), Spy()], target, source)
+    assert seen[0].index is obj.states[0].index and seen[0].target is target
+    assert obj.states[1].target is target  # the default state hands residual() the target
+
+
+def splatreg_prepare(target, needs):
+    from splatreg.residuals.target import prepare_target
+
+    return prepare_target(target, needs)
 
 
 def test_prior_value_is_the_scaled_tangent():
@@ -242,7 +278,7 @@ def test_prior_value_is_the_scaled_tangent():
     np.testing.assert_allclose(prior.residual(T0, None, None), 0, atol=1e-12)
     np.testing.assert_allclose(prior.residual(T0 @ lie.sim3_exp(jnp.asarray(XI7)), None, None),
                                XI7 / sig, atol=1e-10)
-    st = prior.prepare(None, None, quality=Q, transform="se3")
+    st = prepare_state(prior, None, None, quality=Q, transform="se3")
     se = T0 @ lie.se3_exp(jnp.asarray(XI7[:6]))
     np.testing.assert_allclose(_rows(prior, st, se).r[0], np.r_[XI7[:6], 0] / sig, atol=1e-10)
     assert np.all(Prior(sigmas=[1, 2, 3, 4, 5, 6]).sigmas == [1, 2, 3, 4, 5, 6, 1])
@@ -311,5 +347,5 @@ def test_base_is_abstract_and_requirements_are_checked(pair):
             return jnp.zeros((10, 3, 5))
 
     with pytest.raises(ValueError, match="jacobian"):
-        WrongShape(p=p, y=y).linearize(T_SE, WrongShape(p=p, y=y).prepare(
-            None, None, quality=Q, transform="se3"), "se3")
+        WrongShape(p=p, y=y).linearize(T_SE, prepare_state(
+            WrongShape(p=p, y=y), None, None, quality=Q, transform="se3"), "se3")

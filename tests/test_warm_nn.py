@@ -7,7 +7,8 @@ import pytest
 
 from splatreg import _warm_nn as wn
 from splatreg.core import lie
-from splatreg.residuals.base import anchor_knn, warm_match
+from splatreg.residuals.base import warm_match
+from splatreg.residuals.target import anchor_knn
 from splatreg.spatial_index import build_index, nearest
 from splatreg.synthetic import make_pair
 
@@ -118,8 +119,8 @@ def test_register_warm_search_matches_the_exact_search(monkeypatch):
 
     target, source, _ = make_pair("asymmetric", 3000, rotation_deg=10.0, noise=0.001, seed=3)
     warm = register(target, source, residuals=[ICP(point_to_plane=True)])
-    monkeypatch.setattr(ICP, "match_key", lambda self, st: None)
-    monkeypatch.setattr(SDF, "match_key", lambda self, st: None)
+    monkeypatch.setattr(ICP, "has_search", lambda self, st: False)
+    monkeypatch.setattr(SDF, "has_search", lambda self, st: False)
     exact = register(target, source, residuals=[ICP(point_to_plane=True)])
     # rows are summed in another order (spatially sorted only on the warm path)
     np.testing.assert_allclose(np.asarray(warm.T), np.asarray(exact.T), atol=2e-5)
@@ -245,7 +246,7 @@ def test_knn_cell_matches_the_index_estimate():
     """The cell / spacing read off the k-NN lists estimate what the index's own strided-sample
     estimate does (same definitions), and degenerate lists give ``None``."""
     from splatreg import _grid
-    from splatreg.residuals.base import knn_cell
+    from splatreg.residuals.target import knn_cell
 
     tp, mask, index, g, sp, T = _setup()
     _, dist = anchor_knn(tp, mask, 30)

@@ -7,12 +7,14 @@ dataclass *and* a pytree: array fields are traced, everything else is static con
 * the documented user-facing API: ``residual(T, target, source) -> (..., dim)``, an optional
   analytic ``jacobian(T, target, source) -> (..., dim, dof)`` (``None`` means "autodiff it"),
   ``dim()`` and ``requires()``;
-* the compiled-solve protocol the solvers call: ``prepare(target, source, *, quality,
-  transform, target_mask, source_mask) -> state`` runs **once per solve** (target index, normals,
-  the source sample), then the pure ``rows(T, state)`` and ``linearize(T, state, transform)`` run
-  inside the solver's loop. The defaults route through ``residual`` / ``jacobian`` (with
-  ``jax.jacfwd`` over the right-perturbation tangent when ``jacobian`` returns ``None``), so a user
-  subclass only has to implement ``residual`` and ``dim``.
+* the compiled-solve protocol the solvers call: ``target_needs(quality)`` says what the term
+  reads of the target (k-NN lists, spatial index, hop graph, normals); ``prepare(target, source,
+  *, quality, transform, source_mask) -> state`` runs **once per solve** with ``target`` the
+  solve's :class:`~splatreg.residuals.target.PreparedTarget` (the same object for every term),
+  then the pure ``rows(T, state)`` and ``linearize(T, state, transform)`` run inside the
+  solver's loop. The defaults route through ``residual`` / ``jacobian`` (with ``jax.jacfwd``
+  over the right-perturbation tangent when ``jacobian`` returns ``None``), so a user subclass
+  only has to implement ``residual`` and ``dim``.
 
 Jacobians are taken with respect to the right perturbation ``T @ Exp(delta)``, tangent order
 ``[v, omega]`` (se(3), dof 6) or ``[v, omega, sigma]`` (sim(3), dof 7). A 7-column Jacobian is
@@ -25,8 +27,6 @@ exactly once.
 from __future__ import annotations
 
 import abc
-import contextlib
-import contextvars
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -35,13 +35,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
-from splatreg.core.types import Frame, Gaussians, validate_points
+from splatreg.residuals.target import (
+    PreparedTarget, TargetNeeds, anchor_normals, is_traced, mask_of, points_of, prepare_target,
+)
 
 __all__ = [
     "Residual", "RobustKernel", "Huber", "Cauchy", "resolve_robust", "Rows", "Inputs",
     "dof_of", "points_of", "mask_of", "sample_rows", "point_jacobian", "plane_jacobian", "map_rows",
-    "anchor_normals", "PreparedResidual", "opt_int", "opt_float", "TargetCache",
-    "target_cache_scope", "target_work", "source_work",
+    "anchor_normals", "PreparedResidual", "opt_int", "opt_float", "TargetNeeds",
+    "PreparedTarget", "prepare_state", "spatial_order", "SearchResidual", "source_sample",
 ]
 
 _TRANSFORMS = {"se3": 6, "sim3": 7}
@@ -212,13 +214,23 @@ class Residual(eqx.Module):
 
     # ----- compiled-solve protocol
 
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
-        """Once-per-solve preparation; the default state is ``Inputs(target, source)``.
+    def target_needs(self, quality) -> TargetNeeds:
+        """What this term reads of the :class:`~splatreg.residuals.target.PreparedTarget`
+        beyond its points and mask (default: nothing)."""
+        return TargetNeeds()
 
-        Runs outside the iteration loop. The returned pytree is what :meth:`rows` and
+    traced_prepare = True  # prepare works on traced inputs (register_batch prepares in jit)
+
+    def prepare(self, target, source, *, quality, transform, source_mask=None):
+        """Once-per-solve preparation; the default state is ``Inputs(target.target, source)``.
+
+        ``target`` is the solve's :class:`~splatreg.residuals.target.PreparedTarget`, the same
+        object every term of the solve receives (``target.target`` the target as handed in,
+        ``target.mask`` its validity mask, plus what :meth:`target_needs` asked for). Runs
+        outside the iteration loop. The returned pytree is what :meth:`rows` and
         :meth:`linearize` receive each iteration.
         """
-        return Inputs(target, source)
+        return Inputs(target.target, source)
 
     def rows(self, T, state) -> Rows:
         """Raw rows at pose ``T`` (pure, differentiable in ``T``). Default: :meth:`residual`."""
@@ -262,8 +274,7 @@ def _fit_jacobian(J, n: int, dim: int, dof: int, name: str):
     return jnp.reshape(J, (n, dim, dof))
 
 
-def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
+_is_traced = is_traced
 
 
 def opt_int(v, owner: str, name: str, lo: int):
@@ -289,31 +300,6 @@ def opt_float(v, owner: str, name: str, ok=lambda f: f > 0, desc: str = "> 0"):
 
 
 # --------------------------------------------------------------------------- shared helpers
-
-
-def points_of(x, name: str):
-    """``(N, 3)`` points of a ``Gaussians`` (means), a ``Frame`` (point_cloud) or an array."""
-    if isinstance(x, Gaussians):
-        pts = x.means
-    elif isinstance(x, Frame):
-        if x.point_cloud is None:
-            raise ValueError(f"{name}: this residual needs points but the Frame has no point_cloud")
-        pts = x.point_cloud
-    else:
-        pts = x if hasattr(x, "shape") else np.asarray(x)
-    # validated once per solve (the residuals of one solve ask for the same clouds)
-    return source_work(pts, None, ("points",), lambda: jnp.asarray(
-        validate_points(pts, f"{name} points", allow_empty=False)))
-
-
-def mask_of(mask, n: int, name: str):
-    """A boolean ``(n,)`` validity mask (all True for ``None``); ``ValueError`` on a bad shape."""
-    if mask is None:
-        return jnp.ones((n,), bool)
-    mask = jnp.asarray(mask)
-    if mask.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {tuple(mask.shape)}")
-    return mask.astype(bool)
 
 
 def sample_rows(points, mask, n_points, seed: int = 0):
@@ -398,220 +384,6 @@ def map_rows(fn, arrays, chunk: int):
     return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:n], out)
 
 
-def _parked(points, m: np.ndarray) -> np.ndarray:
-    """``points`` with the padded rows parked far away on a line, so they never enter a real
-    neighbourhood (the kernels then see one shape per bucket)."""
-    pts = np.asarray(points)
-    valid = np.flatnonzero(m)
-    if valid.size == 0:
-        raise ValueError("target_mask: no valid target points")
-    if valid.size == m.size:
-        return pts
-    lo, hi = pts[valid].min(0), pts[valid].max(0)
-    ext = float(np.max(hi - lo)) or 1.0
-    pad = np.flatnonzero(~m)
-    parked = pts.copy()
-    parked[pad] = hi + 10.0 * ext
-    parked[pad, 0] += ext * np.arange(1, pad.size + 1)
-    return parked
-
-
-def anchor_knn(points, mask, k: int):
-    """Exact k-NN lists of every row among the rows: ``(ids int32 (M, k'), dist (M, k'))``,
-    ``k' = min(k, M)``, nearest first; ``ids`` on the device, ``dist`` a host (numpy) array in
-    the points' dtype (its readers take a few columns). Each valid row lists itself first, then
-    its nearest valid rows; when fewer than ``k'`` rows are valid its remaining columns name a
-    padded row at distance ``inf`` (so :func:`splatreg._warm_nn.hop_graph` sees a list holding
-    every valid row). A padded row lists only itself, at distance 0. Host-side
-    (:func:`splatreg.geometry._search.host_self_knn` over the valid rows only), once per target;
-    shared by the normal estimation and the warm correspondence search (:mod:`splatreg._warm_nn`)
-    through the :class:`TargetCache`."""
-    from splatreg.geometry._search import host_self_knn
-
-    m = np.asarray(mask, bool)
-    pts = np.asarray(points)
-    n, kk = m.size, min(int(k), m.size)
-    valid = np.flatnonzero(m)
-    if valid.size == 0:
-        raise ValueError("target_mask: no valid target points")
-    dt = np.dtype(jnp.asarray(points).dtype)
-    if valid.size == n:
-        d, i = host_self_knn(pts, kk)
-        return jnp.asarray(i), d.astype(dt, copy=False)
-    kv = min(kk, valid.size)
-    prefix = bool(m[:valid.size].all())  # the bucket padding: valid rows first
-    d_v, i_v = host_self_knn(pts[:valid.size] if prefix else pts[valid], kv)
-    i_v = i_v if prefix else valid[i_v].astype(np.int32)
-    if kv < kk:  # fewer valid rows than columns: a padded row at distance inf
-        i_v = np.concatenate([i_v, np.full((valid.size, kk - kv), np.flatnonzero(~m)[0],
-                                           np.int32)], axis=1)
-        d_v = np.concatenate([d_v, np.full((valid.size, kk - kv), np.inf)], axis=1)
-    pad = np.flatnonzero(~m).astype(np.int32)
-    if prefix:
-        ids = np.concatenate([i_v, np.repeat(pad[:, None], kk, axis=1)])
-        dist = np.concatenate([d_v.astype(dt), np.zeros((pad.size, kk), dt)])
-    else:
-        ids = np.repeat(np.arange(n, dtype=np.int32)[:, None], kk, axis=1)
-        dist = np.zeros((n, kk), dt)
-        ids[valid], dist[valid] = i_v, d_v
-    return jnp.asarray(ids), dist
-
-
-def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
-                   return_neighbours: bool = False, neighbours=None):
-    """Unit normals of the valid rows of ``points`` (k-NN PCA over valid rows only, so padding
-    never enters a neighbourhood); padded rows get ``+z``. Shell-level (runs once per solve).
-
-    ``neighbours``: optional lists from :func:`anchor_knn` (same points, mask and ``>= knn``
-    columns), reused instead of a new search. With ``return_neighbours`` also returns the
-    ``(M, min(knn, M))`` int32 k-NN lists the PCA used (each valid row's nearest valid rows,
-    itself first; padded rows list padded rows).
-    """
-    from splatreg.geometry.normals import estimate_anchor_normals
-
-    m = np.asarray(mask, bool)
-    pts = points if neighbours is not None else _parked(points, m)  # lists never cross padding
-    normals, nb = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
-                                          return_neighbours=True, neighbours=neighbours)
-    if not m.all():
-        normals = _plus_z_where_padded(normals, jnp.asarray(m))
-    return (normals, jnp.asarray(nb, jnp.int32)) if return_neighbours else normals
-
-
-@jax.jit
-def _plus_z_where_padded(normals, mask):
-    return jnp.where(mask[:, None], normals, jnp.zeros_like(normals).at[:, 2].set(1))
-
-
-# --------------------------------------------------------------------------- target-side cache
-
-
-class TargetCache:
-    """Target-side prepared work (spatial index, normals, neighbour lists), keyed by the target.
-
-    Entries are keyed by the identity of the ``target`` / ``target_mask`` objects a residual's
-    ``prepare`` receives plus a description of the work (e.g. ``("normals", 30, "centroid")``),
-    and hold references to those objects, so an entry can never be served for another target.
-    :func:`splatreg.solvers.base.prepare_objective` installs a fresh cache for each solve (the
-    ICP and SDF terms then share one index); :class:`splatreg.Tracker` keeps one across frames
-    (its target never changes). ``hits`` / ``misses`` count lookups.
-    """
-
-    def __init__(self):
-        self._store = {}
-        self._transient = {}
-        self.hits = 0
-        self.misses = 0
-
-    def get(self, target, mask, key, fn, *, transient: bool = False):
-        """``fn()`` computed once per ``(target, mask, key)``; ``transient`` entries (source-side
-        work) live only until :meth:`clear_transient` (the end of the solve)."""
-        store = self._transient if transient else self._store
-        k = (id(target), id(mask), key)
-        hit = store.get(k)
-        if hit is not None and hit[0] is target and hit[1] is mask:
-            self.hits += 1
-            return hit[2]
-        self.misses += 1
-        value = fn()
-        store[k] = (target, mask, value)
-        return value
-
-    def __len__(self) -> int:
-        """Number of kept (target-side) entries."""
-        return len(self._store)
-
-    def clear_transient(self):
-        """Drop the per-solve (source-side) entries."""
-        self._transient.clear()
-
-
-_ACTIVE_CACHE: contextvars.ContextVar = contextvars.ContextVar("splatreg_target_cache",
-                                                               default=None)
-
-
-@contextlib.contextmanager
-def target_cache_scope(cache: TargetCache | None = None):
-    """Make ``cache`` (a new one for ``None``) the active :class:`TargetCache` in this block;
-    an already active cache is kept when ``cache`` is ``None``. Yields the active cache."""
-    active = _ACTIVE_CACHE.get()
-    use = cache if cache is not None else (active if active is not None else TargetCache())
-    token = _ACTIVE_CACHE.set(use)
-    try:
-        yield use
-    finally:
-        _ACTIVE_CACHE.reset(token)
-
-
-def target_index(target, target_mask, points, mask, knn: int):
-    """The target's :class:`~splatreg.spatial_index.SpatialIndex` through the active cache.
-
-    With concrete points its cell and spacing are read off the target's exact k-NN lists
-    (``("knn", knn)``, the lists :func:`hop_work` and the normals share) by
-    :func:`knn_cell`, instead of the index's own strided-sample estimate (the same quantities,
-    measured on every anchor). Traced points, or lists too short to measure the cell on:
-    :func:`splatreg.spatial_index.build_index`'s auto cell."""
-    from splatreg.spatial_index import build_index, index_with_spacing
-
-    def build():
-        if not (_is_traced(points) or _is_traced(mask)):
-            _, dist = target_work(target, target_mask, ("knn", knn),
-                                  lambda: anchor_knn(points, mask, knn))
-            measured = knn_cell(np.asarray(dist), np.asarray(mask, bool))  # host lists
-            if measured is not None:
-                return index_with_spacing(points, measured[1], measured[0], mask=mask)
-        return build_index(points, mask=mask)
-
-    return target_work(target, target_mask, ("index",), build)
-
-
-_CELL_COLUMN = 11  # the auto cell holds about 11 anchors within one cell of an anchor
-
-
-def knn_cell(dist: np.ndarray, mask: np.ndarray):
-    """``(spacing, cell)`` of an index measured on exact k-NN distance lists ``dist (M, k)``
-    (self first) over the valid rows: the median nearest-distinct-neighbour distance and the
-    median distance to the 11th other neighbour (the auto cell's definition), clamped to
-    ``[s, 8 s]``. ``None`` when the lists are too short or the points (nearly) coincide."""
-    if dist.shape[1] <= _CELL_COLUMN or not mask.any():
-        return None
-    pos, c = dist[mask, 1], dist[mask, _CELL_COLUMN]
-    dup = pos <= 0
-    if dup.any():  # exact duplicates: their nearest neighbour at a positive distance
-        d = dist[mask][dup, 1:]
-        pos[dup] = np.where(d > 0, d, np.inf).min(1)
-    pos, c = pos[np.isfinite(pos)], c[np.isfinite(c)]
-    if pos.size == 0 or c.size == 0:
-        return None
-    s = float(np.median(pos))
-    cell = float(np.clip(np.median(c), s, 8 * s))
-    return (s, cell) if s > 0 and np.isfinite(cell) and cell > 0 else None
-
-
-def hop_work(target, target_mask, points, mask, knn: int, index=None):
-    """``(hop, ids)``: the target's k-NN lists ``ids`` (``("knn", knn)``, shared with the normal
-    estimation; terms pass the quality's ``knn`` or more, so one search serves every term: a
-    shorter neighbourhood is a prefix of these lists) and the warm-search
-    :class:`~splatreg._warm_nn.HopGraph` built from them, through the active cache. When
-    ``points`` are traced (prepared inside ``jit``, as :func:`splatreg.register_batch` does)
-    there is no host search: the hop lists come from the exact ``index`` query (``HOP_K``
-    neighbours; ``ids`` is ``None``), or ``(None, None)`` without an index."""
-    from splatreg._warm_nn import HOP_K, hop_graph
-
-    if _is_traced(points) or _is_traced(mask):
-        if index is None:
-            return None, None
-        from splatreg.spatial_index import knn_query
-
-        ids, dist = knn_query(index, points, min(HOP_K, int(points.shape[0])))
-        return hop_graph(points, mask, ids, dist), None
-    ids, dist = target_work(target, target_mask, ("knn", knn),
-                            lambda: anchor_knn(points, mask, knn))
-    hop = target_work(target, target_mask, ("hop", knn),
-                      lambda: hop_graph(points, mask, ids, dist))
-    return hop, ids
-
-
 def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None,
                entry=None):
     """Nearest target anchor of each ``T``-moved source row: :func:`splatreg._warm_nn.warm_nearest`
@@ -655,24 +427,6 @@ def greedy_match(T, source_points, hop, prev, hops: int = 4):
     return greedy_nearest(hop, q, prev, hops=hops)
 
 
-def target_work(target, mask, key, fn):
-    """``fn()`` through the active :class:`TargetCache` (plain ``fn()`` when none is active).
-
-    For a residual's ``prepare``: ``key`` must describe everything ``fn`` depends on besides
-    ``target`` and ``mask`` (sizes, orientation mode...).
-    """
-    cache = _ACTIVE_CACHE.get()
-    return fn() if cache is None else cache.get(target, mask, key, fn)
-
-
-def source_work(source, mask, key, fn):
-    """Like :func:`target_work` for source-side work (the source sample): shared by the
-    residuals of one solve (so their correspondence searches are the same computation), never
-    kept across solves."""
-    cache = _ACTIVE_CACHE.get()
-    return fn() if cache is None else cache.get(source, mask, key, fn, transient=True)
-
-
 class PreparedResidual(Residual):
     """Base of the builtin residuals: ``residual`` / ``jacobian`` go through :meth:`prepare`
     (with the full-quality :class:`~splatreg.quality.QualityConfig`) and the compiled-loop
@@ -680,19 +434,30 @@ class PreparedResidual(Residual):
     layers compute the same thing. Rows the solver would ignore (padding, rejected
     correspondences) are returned as zeros."""
 
-    reorders_rows = True  # the solver may permute its source rows (see match_key)
+    # the solver may put the source sample in spatial order; False: the term keeps its own row
+    # order (its rows are then not the shared sample's, so it shares no search)
+    reorders_rows = True
 
-    def match_key(self, state):
-        """Identity of this term's nearest-neighbour search at a pose, or ``None`` (no search to
-        share or warm-start). :func:`splatreg.solvers.base.evaluate` runs one :meth:`match` per
-        distinct key and hands the result to every term with that key."""
-        return None
+    samples_source = False  # prepare takes the solve's shared source sample (``sample=``)
+
+    def sample_size(self, quality):
+        """Source rows this term samples (``None``: every row). ``quality`` does not enter:
+        an explicit term is honoured as configured (:func:`splatreg.api.default_residuals`
+        fills ``n_points`` from the quality policy). Terms of one solve with the same sample size
+        share one sample, and so one correspondence search."""
+        return getattr(self, "n_points", None)
+
+    def has_search(self, state) -> bool:
+        """Whether this term finds correspondences by a nearest-neighbour search over the
+        prepared target's hop graph (:meth:`match`); the terms of a solve that share a source
+        sample share that search (:attr:`splatreg.solvers.base.Objective.searches`)."""
+        return False
 
     def match(self, T, state, prev, hops: int = 1, beyond=None):
         """``(idx (n,), dist (n,))``: the nearest target anchor of each transformed source row,
         warm-started from ``prev`` (the previous answers, or ``None``: exact search; ``hops``,
         ``beyond``: see :func:`splatreg._warm_nn.warm_nearest`). Called only for terms whose
-        :meth:`match_key` is not ``None``; a subclass that returns a key must implement it."""
+        :meth:`has_search` is true; a subclass that returns true must implement it."""
         raise NotImplementedError(f"{type(self).__name__} has no correspondence search")
 
     def approx_match(self, T, state, prev, hops: int = 4):
@@ -713,7 +478,7 @@ class PreparedResidual(Residual):
     def _state(self, target, source, transform):
         from splatreg.quality import QualityConfig
 
-        return self.prepare(target, source, quality=QualityConfig(), transform=transform)
+        return prepare_state(self, target, source, quality=QualityConfig(), transform=transform)
 
     def residual(self, T, target, source):
         T = jnp.asarray(T)
@@ -727,6 +492,38 @@ class PreparedResidual(Residual):
         return jnp.where(rows.mask[:, None, None], J, 0)
 
 
+class SearchResidual(PreparedResidual):
+    """A builtin term over a source sample whose rows come from nearest-neighbour
+    correspondences in the prepared target (ICP, SDF): its state holds ``source_points``,
+    ``source_mask``, ``index`` and ``hop`` (the warm-search graph, ``None`` for no search), and
+    it implements ``_eval(T, state, dof, match=None) -> (Rows, J)`` and :meth:`match`. Rows,
+    Jacobians, the approximate (coarse-stage) search and the matched linearisation follow."""
+
+    samples_source = True
+
+    def _knn(self, quality) -> int:
+        """This term's neighbourhood: its ``knn``, else the quality's."""
+        return self.knn or quality.knn
+
+    def _eval(self, T, state, dof: int, match=None):
+        raise NotImplementedError
+
+    def rows(self, T, state) -> Rows:
+        return self._eval(T, state, 0)[0]
+
+    def linearize(self, T, state, transform: str):
+        return self._eval(T, state, dof_of(transform))
+
+    def linearize_matched(self, T, state, transform: str, match):
+        return self._eval(T, state, dof_of(transform), match)
+
+    def has_search(self, state) -> bool:
+        return state.hop is not None
+
+    def approx_match(self, T, state, prev, hops: int = 4):
+        return greedy_match(T, state.source_points, state.hop, prev, hops)
+
+
 @eqx.filter_jit
 def _rows_jit(res, T, state):
     return res.rows(T, state)
@@ -735,3 +532,21 @@ def _rows_jit(res, T, state):
 @eqx.filter_jit
 def _linearize_jit(res, T, state, transform):
     return res.linearize(T, state, transform)
+
+
+def prepare_state(residual: Residual, target, source, *, quality, transform: str,
+                  target_mask=None, source_mask=None):
+    """One term's state on its own: the target prepared for just this term, then its
+    :meth:`~Residual.prepare` (what :meth:`PreparedResidual.residual` and
+    :func:`splatreg.testing.assert_residual_jacobian` evaluate)."""
+    prepared = prepare_target(target, residual.target_needs(quality), target_mask=target_mask)
+    return residual.prepare(prepared, source, quality=quality, transform=transform,
+                            source_mask=source_mask)
+
+
+def source_sample(source, source_mask, n_points):
+    """``(points, mask)``: the deterministic sample of ``n_points`` valid source rows
+    (:func:`sample_rows`; every row for ``None``) a builtin term reads when the solve hands it
+    no shared sample."""
+    src = points_of(source, "source")
+    return sample_rows(src, mask_of(source_mask, src.shape[0], "source_mask"), n_points)

@@ -34,9 +34,8 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.residuals.base import (
-    PreparedResidual, Rows, anchor_normals, dof_of, greedy_match, hop_work, index_tiers, map_rows,
-    mask_of, plane_jacobian, opt_float, opt_int, point_jacobian, points_of, sample_rows,
-    source_work, target_index, target_work, warm_match,
+    Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, plane_jacobian, opt_float,
+    opt_int, point_jacobian, source_sample, warm_match,
 )
 from splatreg.spatial_index import nearest
 
@@ -60,7 +59,7 @@ class ICPState(eqx.Module):
     chunk: int = eqx.field(static=True)
 
 
-class ICP(PreparedResidual):
+class ICP(SearchResidual):
     """``ICP(point_to_plane=False, weight=1.0, robust=None, *, max_correspondence_distance=None,
     trim=None, n_points=None, knn=None)``.
 
@@ -71,8 +70,8 @@ class ICP(PreparedResidual):
             points' units); ``None`` keeps every pair. Held as an array leaf, so solves with
             different distances share one compiled program.
         trim: keep only the closest ``trim`` fraction of pairs, in ``(0, 1]``; ``None`` = all.
-        n_points: source samples (deterministic random subset); ``None`` takes the quality
-            policy's ``n_points`` (``None`` there = every source point).
+        n_points: source samples (deterministic random subset); ``None`` = every source point
+            (the quality policy's ``n_points`` fills only :func:`splatreg.api.default_residuals`).
         knn: normal-estimation neighbourhood (point-to-plane); ``None`` = the quality's ``knn``.
     """
 
@@ -99,38 +98,32 @@ class ICP(PreparedResidual):
     def requires(self) -> frozenset:
         return frozenset({"target_points", "source_points"})
 
-    def prepare_target(self, target, *, quality, target_mask=None):
-        """The target-only part of :meth:`prepare`: ``(points, mask, index, hop graph, k-NN
-        lists, normals)``, all through the active
-        :class:`~splatreg.residuals.base.TargetCache` (shared with an SDF term of the same
-        solve, across a Tracker's frames, and with a prefetch that ran it ahead)."""
-        tp = points_of(target, "target")
-        tmask = mask_of(target_mask, tp.shape[0], "target_mask")
-        knn = self.knn or quality.knn
-        index = target_index(target, target_mask, tp, tmask, max(knn, quality.knn))
-        hop, nb = hop_work(target, target_mask, tp, tmask, max(knn, quality.knn), index)
-        normals = None
-        if self.point_to_plane:
-            # the sign of a normal cancels in r^2 and J^T r: skip the orientation pass
-            normals = target_work(target, target_mask, ("normals", knn, "centroid"),
-                                  lambda: anchor_normals(tp, tmask, knn, orient="centroid",
-                                                         neighbours=nb))
-        return tp, tmask, index, hop, nb, normals
+    def target_needs(self, quality) -> TargetNeeds:
+        """The index, the hop graph over ``max(knn, quality.knn)``-NN lists, and (point-to-plane)
+        centroid-oriented normals: the sign of a normal cancels in ``r^2`` and ``J^T r``."""
+        k = self._knn(quality)
+        return TargetNeeds(max(k, quality.knn), index=True, hop=True,
+                           normals=((k, "centroid"),) if self.point_to_plane else ())
 
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+    @property
+    def traced_prepare(self) -> bool:
+        return not self.point_to_plane  # normals are a host computation
+
+    def prepare(self, target, source, *, quality, transform, source_mask=None, sample=None):
+        """State over the :class:`~splatreg.residuals.target.PreparedTarget` ``target`` and the
+        source sample (``sample``: the solve's shared ``(points, mask)``, else drawn here)."""
         dof_of(transform)
-        tp, tmask, index, hop, _, normals = self.prepare_target(target, quality=quality,
-                                                                target_mask=target_mask)
-        src = points_of(source, "source")
-        n = self.n_points if self.n_points is not None else quality.n_points
-        sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(
-            src, mask_of(source_mask, src.shape[0], "source_mask"), n))
+        tp, index = target.points, target.index
+        normals = target.normals_for(self._knn(quality), "centroid")[0] \
+            if self.point_to_plane else None
+        sp, sm = sample if sample is not None else \
+            source_sample(source, source_mask, self.n_points)
         dt = tp.dtype
         tau = None if self.max_correspondence_distance is None else \
             jnp.asarray(self.max_correspondence_distance, dt)
         overlap = tau if tau is not None else _OVERLAP_SPACINGS * _spacing(index, tp, dt)
         trim = None if self.trim is None else jnp.asarray(self.trim, dt)
-        return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, hop,
+        return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, target.hop,
                         chunk=quality.jac_row_chunk)
 
     def _search(self, index, q, cap=None):
@@ -164,33 +157,16 @@ class ICP(PreparedResidual):
                                   (state.source_points,) + tuple(match), state.chunk)
         return _select(r, dist, state), J
 
-    def rows(self, T, state: ICPState) -> Rows:
-        return self._eval(T, state, 0)[0]
-
-    def linearize(self, T, state: ICPState, transform: str):
-        return self._eval(T, state, dof_of(transform))
-
-    def match_key(self, state: ICPState):
-        if state.hop is None:
-            return None
-        return id(state.source_points), id(state.hop.ids)
-
     def match(self, T, state: ICPState, prev, hops: int = 1, beyond=None):
         # `beyond`: the cap of every term sharing this search (None when one reads them all)
         return warm_match(lambda q: self._search(state.index, q, beyond), T,
                           state.source_points, state.hop, prev, hops, beyond,
                           **index_tiers(state.index))
 
-    def approx_match(self, T, state: ICPState, prev, hops: int = 4):
-        return greedy_match(T, state.source_points, state.hop, prev, hops)
-
     def rejects_beyond(self, state: ICPState):
         # a pair beyond the cap only counts as "beyond the cap" (_select): its distance, its
         # anchor and the overlap test (whose distance is the cap) do not read the exact value
         return state.max_distance
-
-    def linearize_matched(self, T, state: ICPState, transform: str, match):
-        return self._eval(T, state, dof_of(transform), match)
 
 
 def _select(r, dist, state: ICPState) -> Rows:

@@ -177,12 +177,14 @@ class Photometric(PreparedResidual):
     def requires(self) -> frozenset:
         return frozenset({"target_gaussians", "source_gaussians"})
 
-    def prepare(self, target, source, *, quality=None, transform="se3", target_mask=None,
-                source_mask=None):
+    def prepare(self, target, source, *, quality=None, transform="se3", source_mask=None):
         """Cameras around the target, the target renders, the source arrays (once per solve).
 
-        Rows masked out (``False`` in ``target_mask`` / ``source_mask``, e.g. bucket padding)
-        are made invisible (opacity logit -40) rather than rendered."""
+        ``target`` is the solve's :class:`~splatreg.residuals.target.PreparedTarget` (its
+        ``target`` the target splat). Rows masked out (``False`` in its ``mask`` /
+        ``source_mask``, e.g. bucket padding) are made invisible (opacity logit -40) rather than
+        rendered."""
+        target, target_mask = target.target, target.mask
         _require_colors(target, source)
         target, source = _hide(target, target_mask), _hide(source, source_mask)
         cams, K, near = self._cameras(target)
@@ -429,13 +431,9 @@ def refine_photometric(target, source, T, *, transform="se3", n_views=6, width=6
         radius: camera distance from the target centroid in target units; ``None`` uses
             ``radius_mult`` x the target's 95th-percentile radius. fov_deg: field of view.
         dssim_weight: ``w`` of ``(1 - w) L1 + w D-SSIM`` in ``[0, 1]``; the default 0.2 is
-            3DGS's training weight. Measured on the symmetric bottle rotated 20 deg about its
-            axis (float32; the geometric solve leaves 21-22 deg): with 2,000 Gaussians, 32 px,
-            4 views, 12 iterations the error after the stage was 0.30 deg at ``w = 0``, 0.29
-            at 0.1, 0.31 at 0.2 (same warm time); with 8,000 Gaussians and the defaults
-            (64 px, 6 views, 30 iterations) 0.15 deg at ``w = 0`` and 0.26 at 0.2. Two
-            samplings of one object differ in fine structure, which the SSIM term sees; lower
-            ``w`` when the captures share their lighting.
+            3DGS's training weight. Two samplings of one object differ in fine structure,
+            which the SSIM term sees; lower ``w`` when the captures share their lighting (the
+            README's photometric results compare weights).
         jac_mode: ``"fwd"`` (linearise once, tangents one by one) or ``"vmap"`` (``jacfwd``).
         max_iters: total LM iterations, split evenly over the ladder levels (at least one
             each; every level also evaluates its starting pose once, since costs at different

@@ -58,7 +58,7 @@ class Prior(Residual):
     def dim(self) -> int:
         return 7
 
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
+    def prepare(self, target, source, *, quality, transform, source_mask=None):
         return PriorState(dof_of(transform) == 6)
 
     def rows(self, T, state) -> Rows:

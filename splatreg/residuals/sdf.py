@@ -10,9 +10,9 @@ bandwidth ``sigma``), one row per source sample. The field returns ``d`` and its
 (the last column only for Sim(3)). Prepared once per solve: anchor normals (k-NN PCA, outward),
 anchor weights, ``sigma`` (auto: twice the median Gaussian scale of the target), the source
 sample and, for the truncated field, a spatial index over the anchors (and, with
-``neighbours="graph"``, the anchors' k-NN lists). Target-side work goes through the active
-:class:`~splatreg.residuals.base.TargetCache`, so it is shared with an ICP term of the same solve
-and reused across a :class:`splatreg.Tracker`'s frames.
+``neighbours="graph"``, the anchors' k-NN lists). Target-side work comes from the solve's
+:class:`~splatreg.residuals.target.PreparedTarget`, so it is shared with an ICP term of the same
+solve and reused across a :class:`splatreg.Tracker`'s frames.
 """
 
 from __future__ import annotations
@@ -29,9 +29,8 @@ from splatreg.core.types import Gaussians
 from splatreg.geometry.gaussian_sdf import _finalize, _trunc_block, sdf_field, sdf_field_trunc
 from splatreg.geometry.gaussian_sdf import _prepare as _sdf_inputs
 from splatreg.residuals.base import (
-    PreparedResidual, Rows, anchor_normals, dof_of, greedy_match, hop_work, index_tiers, map_rows,
-    mask_of, opt_float, opt_int, plane_jacobian, points_of, sample_rows, source_work,
-    target_index, target_work, warm_match,
+    Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, opt_float, opt_int,
+    plane_jacobian, source_sample, warm_match,
 )
 from splatreg.spatial_index import nearest
 
@@ -77,7 +76,7 @@ def auto_sdf_sigma(target: Gaussians, mask=None):
     return sigma
 
 
-class SDF(PreparedResidual):
+class SDF(SearchResidual):
     """``SDF(sigma=None, weight=1.0, n_points=None, *, robust=None, trunc_sigmas=None,
     use_opacity=False, knn=None, neighbours="index")``.
 
@@ -85,8 +84,8 @@ class SDF(PreparedResidual):
         sigma: kernel bandwidth in the target's units; ``None`` (or ``"auto"``) derives it as
             twice the target's median Gaussian scale (needs a ``Gaussians`` target).
         weight, robust: as :class:`~splatreg.residuals.base.Residual`.
-        n_points: source samples (deterministic random subset); ``None`` takes the quality
-            policy's ``n_points`` (``None`` there = every source point).
+        n_points: source samples (deterministic random subset); ``None`` = every source point
+            (the quality policy's ``n_points`` fills only :func:`splatreg.api.default_residuals`).
         trunc_sigmas: ``None`` evaluates the full field (every anchor); a value keeps each
             query's ``k`` nearest anchors (through a spatial index) within
             ``trunc_sigmas * sigma`` -- the fast tracking path.
@@ -135,55 +134,46 @@ class SDF(PreparedResidual):
             need.add("target_gaussians")
         return frozenset(need)
 
-    def prepare_target(self, target, *, quality, target_mask=None):
-        """The target-only part of :meth:`prepare`: ``(anchors, mask, hop graph, normals,
-        neighbour graph, opacity weights, sigma, index, trunc)``, through the active
-        :class:`~splatreg.residuals.base.TargetCache` (see ``ICP.prepare_target``)."""
-        anchors = points_of(target, "target")
-        tmask = mask_of(target_mask, anchors.shape[0], "target_mask")
-        knn = self.knn or quality.knn
-        hop, nb = hop_work(target, target_mask, anchors, tmask, max(knn, quality.knn))
-        normals, graph = target_work(
-            target, target_mask, ("normals+neighbours", knn, "propagate"),
-            lambda: anchor_normals(anchors, tmask, knn, orient="propagate",
-                                   return_neighbours=True, neighbours=nb))
+    def target_needs(self, quality) -> TargetNeeds:
+        """Outward (propagated) normals with their neighbour lists; the index for the truncated
+        field; the hop graph for ``neighbours="graph"``."""
+        k = self._knn(quality)
+        return TargetNeeds(max(k, quality.knn), index=self.trunc_sigmas is not None,
+                           hop=self.neighbours == "graph", normals=((k, "propagate"),))
+
+    traced_prepare = False  # the normals and the auto sigma are host computations
+
+    def prepare(self, target, source, *, quality, transform, source_mask=None, sample=None):
+        """State over the :class:`~splatreg.residuals.target.PreparedTarget` ``target`` and the
+        source sample (``sample``: the solve's shared ``(points, mask)``, else drawn here)."""
+        dof_of(transform)
+        anchors, tmask = target.points, target.mask
+        normals, graph = target.normals_for(self._knn(quality), "propagate")
+        g = target.target
         weights = None
         if self.use_opacity:
-            if not isinstance(target, Gaussians):
+            if not isinstance(g, Gaussians):
                 raise ValueError("SDF(use_opacity=True) needs a Gaussians target (its opacities)")
-            op = jnp.reshape(jnp.asarray(target.opacities, anchors.dtype), (-1,))
-            weights = jax.nn.sigmoid(op)
+            weights = jax.nn.sigmoid(jnp.reshape(jnp.asarray(g.opacities, anchors.dtype), (-1,)))
         if self.sigma is None:
-            if not isinstance(target, Gaussians):
+            if not isinstance(g, Gaussians):
                 raise ValueError(
                     "SDF(sigma=None) derives sigma from the target's Gaussian scales, but the "
-                    f"target is a {type(target).__name__}; pass sigma= explicitly"
+                    f"target is a {type(g).__name__}; pass sigma= explicitly"
                 )
-            sigma = target_work(target, target_mask, ("sdf_sigma",), lambda: auto_sdf_sigma(
-                target, None if target_mask is None else tmask))
+            sigma = auto_sdf_sigma(g, tmask)
         else:
             sigma = self.sigma
-        index, trunc = None, None
-        if self.trunc_sigmas is not None:
-            index = target_index(target, target_mask, anchors, tmask, max(knn, quality.knn))
-            trunc = jnp.asarray(self.trunc_sigmas, anchors.dtype)
-        return anchors, tmask, hop, normals, graph, weights, sigma, index, trunc
-
-    def prepare(self, target, source, *, quality, transform, target_mask=None, source_mask=None):
-        dof_of(transform)
-        anchors, tmask, hop, normals, graph, weights, sigma, index, trunc = self.prepare_target(
-            target, quality=quality, target_mask=target_mask)
-        knn = self.knn or quality.knn
-        if self.neighbours != "graph":
-            graph, hop = None, None
-        src = points_of(source, "source")
-        n = self.n_points if self.n_points is not None else quality.n_points
-        sp, sm = source_work(source, source_mask, ("sample", n), lambda: sample_rows(
-            src, mask_of(source_mask, src.shape[0], "source_mask"), n))
+        trunc = None if self.trunc_sigmas is None else jnp.asarray(self.trunc_sigmas,
+                                                                    anchors.dtype)
+        index = target.index if trunc is not None else None
+        graph, hop = (graph, target.hop) if self.neighbours == "graph" else (None, None)
+        sp, sm = sample if sample is not None else \
+            source_sample(source, source_mask, self.n_points)
         return SDFState(
             anchors, normals, weights, tmask, jnp.asarray(sigma, anchors.dtype), trunc, index,
-            sp, sm, graph, hop, k=min(knn, int(anchors.shape[0])), chunk=quality.jac_row_chunk,
-            sdf_chunk=quality.sdf_chunk_size,
+            sp, sm, graph, hop, k=min(self._knn(quality), int(anchors.shape[0])),
+            chunk=quality.jac_row_chunk, sdf_chunk=quality.sdf_chunk_size,
         )
 
     def _field(self, state: SDFState, q, nearest_ids=None):
@@ -215,26 +205,10 @@ class SDF(PreparedResidual):
         rmse = jnp.sqrt(jnp.sum(jnp.where(m, r[:, 0] ** 2, 0)) / cnt)
         return Rows(r, m, {"rmse": rmse}), J
 
-    def rows(self, T, state: SDFState) -> Rows:
-        return self._eval(T, state, 0)[0]
-
-    def linearize(self, T, state: SDFState, transform: str):
-        return self._eval(T, state, dof_of(transform))
-
-    def match_key(self, state: SDFState):
-        if state.hop is None:
-            return None
-        return id(state.source_points), id(state.hop.ids)
-
     def match(self, T, state: SDFState, prev, hops: int = 1, beyond=None):
         return warm_match(lambda q: nearest(state.index, q), T, state.source_points, state.hop,
                           prev, hops, beyond, **index_tiers(state.index))
 
-    def approx_match(self, T, state: SDFState, prev, hops: int = 4):
-        return greedy_match(T, state.source_points, state.hop, prev, hops)
-
-    def linearize_matched(self, T, state: SDFState, transform: str, match):
-        return self._eval(T, state, dof_of(transform), match)
 
 
 def _graph_field(state: SDFState, q, i=None):

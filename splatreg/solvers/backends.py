@@ -152,11 +152,12 @@ _ENGINE_REASONS = ("converged", "max_iters", "nonfinite")
 
 
 def _run_engine(core, name, residuals, target, source, T0, *, transform, max_iters, quality,
-                target_mask, source_mask, tols):
+                target_mask, source_mask, tols, prepared_target=None):
     t0 = time.perf_counter()
     objective, q, dtype, T0, iters = prepare_run(
         residuals, target, source, T0, transform=transform, max_iters=max_iters,
-        quality=quality, target_mask=target_mask, source_mask=source_mask)
+        quality=quality, target_mask=target_mask, source_mask=source_mask,
+        prepared_target=prepared_target)
     jax.block_until_ready(objective)
     t1 = time.perf_counter()
     floor = 10 * float(jnp.finfo(dtype).eps)  # finer tolerances are unreachable in this dtype
@@ -177,21 +178,23 @@ def _run_engine(core, name, residuals, target, source, T0, *, transform, max_ite
 
 
 def run_optimistix(residuals, target, source, T0=None, *, transform="se3", max_iters=None,
-                   quality="full", target_mask=None, source_mask=None, rtol=1e-8, atol=1e-8):
+                   quality="full", target_mask=None, source_mask=None, rtol=1e-8, atol=1e-8,
+                   prepared_target=None):
     """``backend="optimistix"``: same inputs and ``(T, info)`` as :func:`run_lm`."""
     return _run_engine(_optimistix_core, "optimistix", residuals, target, source, T0,
                        transform=transform, max_iters=max_iters, quality=quality,
                        target_mask=target_mask, source_mask=source_mask,
-                       tols=((rtol, True), (atol, True)))
+                       tols=((rtol, True), (atol, True)), prepared_target=prepared_target)
 
 
 def run_jaxopt(residuals, target, source, T0=None, *, transform="se3", max_iters=None,
-               quality="full", target_mask=None, source_mask=None, xtol=1e-8, gtol=1e-12):
+               quality="full", target_mask=None, source_mask=None, xtol=1e-8, gtol=1e-12,
+               prepared_target=None):
     """``backend="jaxopt"``: same inputs and ``(T, info)`` as :func:`run_lm`."""
     return _run_engine(_jaxopt_core, "jaxopt", residuals, target, source, T0,
                        transform=transform, max_iters=max_iters, quality=quality,
                        target_mask=target_mask, source_mask=source_mask,
-                       tols=((xtol, True), (gtol, False)))
+                       tols=((xtol, True), (gtol, False)), prepared_target=prepared_target)
 
 
 def _check_backend(backend) -> str:
@@ -216,7 +219,8 @@ def _check_backend(backend) -> str:
 
 
 def solve(residuals, target, source, T0=None, *, transform="se3", backend="builtin",
-          max_iters=None, quality="full", target_mask=None, source_mask=None, **options):
+          max_iters=None, quality="full", target_mask=None, source_mask=None,
+          prepared_target=None, **options):
     """The solve entry point: minimise ``residuals`` over the pose of ``source`` in ``target``.
 
     Args:
@@ -230,6 +234,8 @@ def solve(residuals, target, source, T0=None, *, transform="se3", backend="built
         max_iters: iteration cap (``None`` = the quality's ``max_iters``).
         quality: anything :func:`splatreg.quality.resolve_quality` accepts.
         target_mask, source_mask: optional ``(N,)`` bool validity masks (padding False).
+        prepared_target: the target's :class:`~splatreg.residuals.target.PreparedTarget`, built
+            ahead for these residuals (``None``: built for this solve).
         **options: engine tolerances (builtin: ``xtol``, ``ftol``, ``gtol``, ``lambda_init``,
             ``solver``; optimistix: ``rtol``, ``atol``; jaxopt: ``xtol``, ``gtol``).
 
@@ -243,4 +249,5 @@ def solve(residuals, target, source, T0=None, *, transform="se3", backend="built
     key = _check_backend(backend)
     fn = {"builtin": run_lm, "optimistix": run_optimistix, "jaxopt": run_jaxopt}[key]
     return fn(residuals, target, source, T0, transform=transform, max_iters=max_iters,
-              quality=quality, target_mask=target_mask, source_mask=source_mask, **options)
+              quality=quality, target_mask=target_mask, source_mask=source_mask,
+              prepared_target=prepared_target, **options)

@@ -2,11 +2,10 @@
 
 * :class:`Solver` solves the damped normal equations ``(J^T W J + lambda D) delta = -J^T W r``
   for one step (:class:`DenseSolver` is the default: a dense LU solve of the 6x6 / 7x7 system).
-* :func:`prepare_objective` validates the inputs, resolves the quality policy and runs every
-  residual's ``prepare`` **once** (target index, normals, source sample), returning an
-  :class:`Objective` pytree. Target-side work is shared between the residuals through a
-  :class:`~splatreg.residuals.base.TargetCache` (a fresh one per call unless one is active,
-  as a :class:`splatreg.Tracker`'s is).
+* :func:`prepare_objective` validates the inputs, resolves the quality policy, builds (or
+  takes) the target's :class:`~splatreg.residuals.target.PreparedTarget` and one source sample
+  per sample size, and runs every residual's ``prepare`` **once** with them, returning an
+  :class:`Objective` pytree whose ``searches`` name the terms sharing one correspondence search.
 * :func:`evaluate` is the one assembly path for every residual term, used inside the compiled
   loops: rows and Jacobians from each residual, masked rows zeroed, the robust IRLS weight and the
   residual ``weight`` applied exactly once, ``J^T W J`` / ``J^T W r`` accumulated (``dof x dof``),
@@ -17,7 +16,6 @@
 from __future__ import annotations
 
 import abc
-import dataclasses
 from typing import Any, NamedTuple, Sequence
 
 import equinox as eqx
@@ -28,12 +26,14 @@ import numpy as np
 from splatreg.core.types import Frame, Gaussians
 from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.residuals.base import (
-    Residual, dof_of, points_of, resolve_robust, spatial_order, target_cache_scope,
+    PreparedResidual, Residual, dof_of, mask_of, points_of, resolve_robust, sample_rows,
+    spatial_order,
 )
+from splatreg.residuals.target import PreparedTarget, merge_needs, prepare_target
 
 __all__ = [
-    "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation",
-    "prepare_objective", "evaluate", "tangent_scale", "prepared_dtype",
+    "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation", "Search",
+    "prepare_objective", "evaluate", "tangent_scale", "prepared_dtype", "target_needs",
 ]
 
 
@@ -67,14 +67,25 @@ class DenseSolver(Solver):
         return -jnp.linalg.solve(A, problem.g)
 
 
+class Search(NamedTuple):
+    """One correspondence search shared by the terms ``members`` (indices into the objective's
+    residuals; one source sample, one target hop graph); ``cap``: the term whose rejection
+    distance bounds it (``None``: some member reads every exact match)."""
+
+    members: tuple
+    cap: int | None = None
+
+
 class Objective(eqx.Module):
     """A prepared least-squares objective: residual configs, their once-per-solve states, the
-    transform kind and the length scale used to make the translation tangent dimensionless."""
+    transform kind, the length scale used to make the translation tangent dimensionless, and
+    the shared correspondence ``searches`` (static :class:`Search` tuples)."""
 
     residuals: tuple
     states: tuple
     length_scale: Any
     transform: str = eqx.field(static=True)
+    searches: tuple = eqx.field(static=True, default=())
 
     @property
     def dof(self) -> int:
@@ -124,22 +135,12 @@ def _rho(kernel, e2, s):
     return kernel.rho(jnp.sqrt(e2), s)
 
 
-def _match_groups(objective: Objective) -> list:
-    """Residual indices grouped by their correspondence search (``match_key``; trace-time)."""
-    groups = {}
-    for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
-        key = res.match_key(st) if hasattr(res, "match_key") else None
-        if key is not None:
-            groups.setdefault(key, []).append(k)
-    return list(groups.values())
-
-
-def _beyond(objective: Objective, group) -> Any:
-    """The distance every term of ``group`` rejects pairs beyond (one shared cap), or None."""
-    caps = [objective.residuals[k].rejects_beyond(objective.states[k]) for k in group]
-    if any(c is None for c in caps) or any(c is not caps[0] for c in caps):
+def _beyond(objective: Objective, search: Search) -> Any:
+    """The distance every term of ``search`` rejects pairs beyond (one shared cap), or None."""
+    if search.cap is None:
         return None
-    return caps[0]
+    k = search.cap
+    return objective.residuals[k].rejects_beyond(objective.states[k])
 
 
 def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
@@ -176,8 +177,8 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
     ``ref_scales`` (``(n_res,)``) are the robust scales of the current iterate: ``cost_ref`` uses
     them so a trial step is compared with the current cost under the same loss.
 
-    Terms whose ``match_key`` agree (an ICP and an SDF term over one source sample and target)
-    share ONE nearest-neighbour search per pose; ``warm`` (an earlier evaluation's ``warm``)
+    The terms of each of ``objective.searches`` (an ICP and an SDF term over one source sample
+    and target) share ONE nearest-neighbour search per pose; ``warm`` (an earlier evaluation's ``warm``)
     starts each search from that pose's answers (:mod:`splatreg._warm_nn`: the answers stay
     exact, only the cost changes; ``hops`` static, see :func:`splatreg._warm_nn.warm_nearest`).
     ``None`` searches from scratch. ``exact=False`` (static) runs each shared search as the
@@ -186,13 +187,14 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
     """
     matches = {}
     new_warm = []
-    for s, group in enumerate(_match_groups(objective)):
-        res, st = objective.residuals[group[0]], objective.states[group[0]]
+    for s, search in enumerate(objective.searches):
+        k0 = search.members[0]
+        res, st = objective.residuals[k0], objective.states[k0]
         prev = None if warm is None else warm[s]
-        m = res.match(T, st, prev, hops, _beyond(objective, group)) if exact \
+        m = res.match(T, st, prev, hops, _beyond(objective, search)) if exact \
             else res.approx_match(T, st, prev, hops)
         new_warm.append(m[0])
-        matches.update({k: m for k in group})
+        matches.update({k: m for k in search.members})
     parts = []
     for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
         ref = None if ref_scales is None else ref_scales[k]
@@ -284,7 +286,7 @@ def _rms_radius(p, m):
 
 
 def prepare_objective(residuals, target, source, *, transform: str = "se3", quality="full",
-                      target_mask=None, source_mask=None):
+                      target_mask=None, source_mask=None, prepared_target=None):
     """Validate inputs and prepare every residual once.
 
     Args:
@@ -294,60 +296,106 @@ def prepare_objective(residuals, target, source, *, transform: str = "se3", qual
         quality: anything :func:`splatreg.quality.resolve_quality` accepts (resolved here with
             the target / source sizes).
         target_mask, source_mask: optional boolean ``(N,)`` validity masks (padded rows False).
+        prepared_target: a :class:`~splatreg.residuals.target.PreparedTarget` of ``target``
+            built ahead (a :class:`splatreg.Tracker`'s, or one built in a background thread);
+            ``None`` builds one for these residuals.
 
     Returns:
         ``(objective, quality_config)``.
 
     Raises:
-        ValueError: bad residual list, transform, quality, masks, or a residual whose
-            ``requires()`` is not met by the inputs.
+        ValueError: bad residual list, transform, quality, masks, a residual whose
+            ``requires()`` is not met by the inputs, or a ``prepared_target`` lacking what the
+            residuals need.
     """
     residuals = _as_residual_tuple(residuals)
     dof_of(transform)
-    with target_cache_scope() as cache:  # the active cache (a Tracker's), else a fresh one
-        try:
-            return _prepare(residuals, target, source, transform, quality, target_mask,
-                            source_mask)
-        finally:
-            cache.clear_transient()
-
-
-def _prepare(residuals, target, source, transform, quality, target_mask, source_mask):
     for i, r in enumerate(residuals):
         _check_requires(r, i, target, source)
     if isinstance(quality, QualityConfig):
         q = quality
     else:
         q = resolve_quality(quality, target_anchors=_count(target), source_anchors=_count(source))
+    prepared = _prepared_target(residuals, target, target_mask, q, prepared_target)
     dtype = _dtype_of(target, source)
-    states = tuple(
-        r.prepare(target, source, quality=q, transform=transform,
-                  target_mask=target_mask, source_mask=source_mask)
-        for r in residuals
-    )
+    samples = _samples(residuals, source, source_mask, q)
+    states = tuple(_prepare_term(r, prepared, source, q, transform, source_mask, samples)
+                   for r in residuals)
     residuals = tuple(eqx.tree_at(lambda x: x.weight, r, jnp.asarray(r.weight, dtype))
                       for r in residuals)
     L = _length_scale(source, target, source_mask, dtype)
-    return Objective(residuals, _spatially_ordered(residuals, states), L, transform), q
+    return Objective(residuals, states, L, transform, _searches(residuals, states, q)), q
 
 
-def _spatially_ordered(residuals, states) -> tuple:
-    """The source rows of every term with a correspondence search (``match_key``) in spatial
-    order (:func:`~splatreg.residuals.base.spatial_order`; a row order change only reorders the
-    cost's sums). Neighbouring rows then have neighbouring correspondences: the coarse stage's
-    every-``k``-th row is an even subsample and its answers seed the full stage's search. Terms
-    sharing a sample keep sharing one (permuted once)."""
-    done, out = {}, []
-    for r, st in zip(residuals, states):
-        if getattr(r, "reorders_rows", False) and r.match_key(st) is not None:
-            key = (id(st.source_points), id(st.source_mask))
-            if key not in done:
-                perm = spatial_order(st.source_points, st.source_mask)
-                done[key] = (st,) + _take_rows(st.source_points, st.source_mask, perm)
-            # (dataclasses.replace keeps every other field the same object: the terms still
-            # share one index, one graph)
-            st = dataclasses.replace(st, source_points=done[key][1], source_mask=done[key][2])
-        out.append(st)
+def target_needs(residuals, quality):
+    """The merged :class:`~splatreg.residuals.target.TargetNeeds` of a residual list."""
+    return merge_needs(r.target_needs(quality) for r in _as_residual_tuple(residuals))
+
+
+def _prepared_target(residuals, target, target_mask, q, given) -> PreparedTarget:
+    needs = target_needs(residuals, q)
+    if given is None:
+        return prepare_target(target, needs, target_mask=target_mask)
+    if not isinstance(given, PreparedTarget):
+        raise ValueError(f"prepared_target: expected a PreparedTarget, got {type(given).__name__}")
+    if not given.covers(needs):
+        raise ValueError(f"prepared_target: built for {given.needs}, but the residuals need "
+                         f"{needs}; prepare it with splatreg.solvers.base.target_needs")
+    return given
+
+
+def _sample_key(r: Residual, q):
+    """The shared sample a term reads (its size), or ``None`` for a term that takes none."""
+    return ("rows", r.sample_size(q)) if getattr(r, "samples_source", False) else None
+
+
+def _samples(residuals, source, source_mask, q) -> dict:
+    """One ``(points, mask)`` sample per distinct sample size of the builtin terms, in spatial
+    order (:func:`~splatreg.residuals.base.spatial_order`; a row order change only reorders
+    the cost's sums) when a term reading it searches correspondences and every one may be
+    reordered. Neighbouring rows then have neighbouring correspondences: the coarse stage's
+    every-``k``-th row is an even subsample and its answers seed the full stage's search."""
+    users = {}
+    for r in residuals:
+        key = _sample_key(r, q)
+        if key is not None:
+            users.setdefault(key, []).append(r)
+    if not users:
+        return {}
+    src = points_of(source, "source")
+    smask = mask_of(source_mask, src.shape[0], "source_mask")
+    out = {}
+    for key, rs in users.items():
+        sp, sm = sample_rows(src, smask, key[1])
+        if all(r.reorders_rows for r in rs) and any(r.target_needs(q).hop for r in rs):
+            sp, sm = _take_rows(sp, sm, spatial_order(sp, sm))
+        out[key] = (sp, sm)
+    return out
+
+
+def _prepare_term(r: Residual, prepared, source, q, transform, source_mask, samples):
+    key = _sample_key(r, q)
+    if key is None:
+        return r.prepare(prepared, source, quality=q, transform=transform,
+                         source_mask=source_mask)
+    return r.prepare(prepared, source, quality=q, transform=transform, source_mask=source_mask,
+                     sample=samples[key])
+
+
+def _searches(residuals, states, q) -> tuple:
+    """The shared correspondence searches: the searching terms grouped by their sample. A
+    search takes a rejection cap only when it serves a single term that has one."""
+    groups = {}
+    for k, (r, st) in enumerate(zip(residuals, states)):
+        if isinstance(r, PreparedResidual) and r.has_search(st):
+            # a term that keeps its own row order reads rows other than the shared sample's
+            key = _sample_key(r, q) if r.reorders_rows else ("own", k)
+            groups.setdefault(key, []).append(k)
+    out = []
+    for members in groups.values():
+        single = len(members) == 1 and \
+            residuals[members[0]].rejects_beyond(states[members[0]]) is not None
+        out.append(Search(tuple(members), members[0] if single else None))
     return tuple(out)
 
 

@@ -61,7 +61,7 @@ import numpy as np
 from splatreg.core import lie
 from splatreg.core.types import validate_transform
 from splatreg.solvers.base import (
-    DenseSolver, Evaluation, NormalEquations, Objective, Solver, _match_groups, evaluate,
+    DenseSolver, Evaluation, NormalEquations, Objective, Solver, evaluate,
     prepare_objective, prepared_dtype, tangent_scale,
 )
 
@@ -260,13 +260,10 @@ _COARSE_FTOL = 1e-6
 def coarsen_objective(objective: Objective, stride: int) -> Objective:
     """Every ``stride``-th source row of each builtin residual state (those with
     ``source_points`` / ``source_mask``), its weight multiplied by (valid rows before) / (valid
-    rows after), so each term keeps its share of the cost; other states are unchanged (pure)."""
-    residuals, states, cut = [], [], {}
-
-    def every(a):  # one slice per shared array: terms keep sharing their sample (and search)
-        if id(a) not in cut:
-            cut[id(a)] = (a, a[::stride])
-        return cut[id(a)][1]
+    rows after), so each term keeps its share of the cost; other states are unchanged (pure).
+    Terms sharing a sample get the same rows, so their shared searches stay shared."""
+    residuals, states = [], []
+    every = lambda a: a[::stride]  # noqa: E731
 
     for r, st in zip(objective.residuals, objective.states):
         rows = getattr(st, "source_points", None)
@@ -279,7 +276,8 @@ def coarsen_objective(objective: Objective, stride: int) -> Objective:
             r = eqx.tree_at(lambda x: x.weight, r, r.weight * ratio.astype(r.weight.dtype))
         residuals.append(r)
         states.append(st)
-    return Objective(tuple(residuals), tuple(states), objective.length_scale, objective.transform)
+    return Objective(tuple(residuals), tuple(states), objective.length_scale, objective.transform,
+                     objective.searches)
 
 
 def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = None, *,
@@ -310,8 +308,8 @@ def _fine_seeds(objective: Objective, warm, stride: int) -> tuple:
     nearer (in the source) of the two coarse rows around it (rows are in spatial order, so that
     anchor is a few point spacings from the row's own answer)."""
     out = []
-    for group, w in zip(_match_groups(objective), warm):
-        p = objective.states[group[0]].source_points
+    for search, w in zip(objective.searches, warm):
+        p = objective.states[search.members[0]].source_points
         n, nc = p.shape[0], w.shape[0]
         lo = jnp.minimum(jnp.arange(n) // stride, nc - 1)
         hi = jnp.minimum(lo + 1, nc - 1)
@@ -321,41 +319,8 @@ def _fine_seeds(objective: Objective, warm, stride: int) -> tuple:
     return tuple(out)
 
 
-class _Skeleton(NamedTuple):
-    """Static part of an objective whose array leaves were de-duplicated by identity."""
-
-    treedef: Any
-    where: tuple  # per leaf: index into the unique arrays (>= 0) or -1 - index into statics
-    statics: tuple
-
-
-def _dedupe(objective: Objective):
-    """``(unique array leaves, skeleton)``: an array shared by several residual states (one
-    spatial index, one source sample) becomes ONE argument of the compiled solve, so the
-    identical correspondence searches those residuals run are one computation for XLA's
-    common-subexpression elimination."""
-    leaves, treedef = jax.tree_util.tree_flatten(objective)
-    uniq, pos, where, statics = [], {}, [], []
-    for x in leaves:
-        if eqx.is_array(x):
-            if id(x) not in pos:
-                pos[id(x)] = len(uniq)
-                uniq.append(x)
-            where.append(pos[id(x)])
-        else:
-            where.append(-1 - len(statics))
-            statics.append(x)
-    return uniq, _Skeleton(treedef, tuple(where), tuple(statics))
-
-
-def _rebuild(uniq, sk: _Skeleton) -> Objective:
-    leaves = [uniq[w] if w >= 0 else sk.statics[-1 - w] for w in sk.where]
-    return jax.tree_util.tree_unflatten(sk.treedef, leaves)
-
-
 @eqx.filter_jit
-def _run_compiled(uniq, skeleton, T0, params, max_iters, solver, stride):
-    objective = _rebuild(uniq, skeleton)
+def _run_compiled(objective, T0, params, max_iters, solver, stride):
     if stride > 1:
         res, coarse = lm_solve_coarse_to_fine(objective, T0, params, max_iters=max_iters,
                                               solver=solver, stride=stride)
@@ -386,19 +351,20 @@ def _check_max_iters(max_iters, default: int) -> int:
 
 
 def prepare_run(residuals, target, source, T0, *, transform, max_iters, quality, target_mask,
-                source_mask):
+                source_mask, prepared_target=None):
     """The host-side prologue every engine shares: ``(objective, quality config, dtype, T0,
     iteration cap)`` with ``T0`` validated and cast, ``max_iters`` defaulted from the quality."""
     objective, q = prepare_objective(residuals, target, source, transform=transform,
                                      quality=quality, target_mask=target_mask,
-                                     source_mask=source_mask)
+                                     source_mask=source_mask, prepared_target=prepared_target)
     dtype = prepared_dtype(objective)
     return objective, q, dtype, initial_pose(T0, dtype), _check_max_iters(max_iters, q.max_iters)
 
 
 def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,
            quality="full", solver: Solver | None = None, target_mask=None, source_mask=None,
-           xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None):
+           xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None,
+           prepared_target=None):
     """Register ``source`` onto ``target`` with the builtin LM; returns ``(T, info)``.
 
     Args:
@@ -415,6 +381,8 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         coarse: ``None`` / ``1`` (one stage), a stride ``>= 2`` (first solve on every
             ``coarse``-th source row, :func:`lm_solve_coarse_to_fine`, then on all of them) or
             ``"auto"`` (:func:`auto_coarse_stride`; what ``register`` uses from a cold start).
+        prepared_target: the target's :class:`~splatreg.residuals.target.PreparedTarget`, built
+            ahead (``None``: built here, see :func:`~splatreg.solvers.base.prepare_objective`).
 
     Returns:
         ``(T, info)``: ``T`` the ``(4, 4)`` pose (input dtype); ``info`` a dict with ``cost``,
@@ -433,13 +401,13 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
     t0 = time.perf_counter()
     objective, q, dtype, T0, iters = prepare_run(
         residuals, target, source, T0, transform=transform, max_iters=max_iters,
-        quality=quality, target_mask=target_mask, source_mask=source_mask)
+        quality=quality, target_mask=target_mask, source_mask=source_mask,
+        prepared_target=prepared_target)
     params = lm_params(dtype, xtol=xtol, ftol=ftol, gtol=gtol, lambda_init=lambda_init)
     stride = _check_coarse(coarse, objective)
     jax.block_until_ready(objective)
     t1 = time.perf_counter()
-    uniq, skeleton = _dedupe(objective)
-    res, n_c = jax.device_get(_run_compiled(uniq, skeleton, T0, params, iters, solver, stride))
+    res, n_c = jax.device_get(_run_compiled(objective, T0, params, iters, solver, stride))
     extra = {"coarse_iters": int(n_c), "coarse_stride": stride} if stride > 1 else None
     t2 = time.perf_counter()
     timings = {"prepare_s": t1 - t0, "solve_s": t2 - t1, "total_s": t2 - t0}
