@@ -148,7 +148,7 @@ def sort_perm(keys, key_bits: int):
     """Stable permutation sorting non-negative int ``keys < 2**key_bits`` (ties: by index).
 
     LSD radix over single-operand sorts: each pass sorts ``digit << b | position`` packed in one
-    uint32 (``b`` = bits of the length), about 2x faster on CPU than a key/value ``lax.sort``.
+    uint32 (``b`` = bits of the length), cheaper on CPU than a key/value ``lax.sort``.
     """
     n = keys.shape[0]
     ib = max(1, (n - 1).bit_length())
@@ -170,7 +170,7 @@ def sort_perm(keys, key_bits: int):
 def host_sort_perm(keys):
     """:func:`sort_perm` of concrete non-negative int ``keys`` on the host: the same stable
     permutation (ties by index). One NumPy sort of ``key << 32 | index`` (distinct values, so
-    any sort is stable): ~0.15 ms for 20k keys, where XLA's sort takes ~4 ms on CPU."""
+    any sort is stable), cheaper on CPU than XLA's sort."""
     k = np.asarray(keys).astype(np.int64)
     return (np.sort((k << 32) | np.arange(k.size, dtype=np.int64)) & 0xFFFFFFFF).astype(np.int32)
 

@@ -94,9 +94,9 @@ def host_tree(points):
     """A host k-d tree over ``points``: ``query(queries, k, squared=False) -> (dist (Q, k),
     idx int32 (Q, k))``, exact, nearest first (``squared``: squared distances).
 
-    ``pykdtree`` (an OpenMP k-d tree, ~1.3x faster here) when it is installed, searching
-    float32 points in float32 (another ~1.15x; distances then float32, as the device kernels
-    compute them) and anything else in float64; else ``scipy.spatial.cKDTree`` in float64 on
+    ``pykdtree`` (an OpenMP k-d tree) when it is installed, searching float32 points in
+    float32 (distances then float32, as the device kernels compute them) and anything else in
+    float64; else ``scipy.spatial.cKDTree`` in float64 on
     every core. Among exactly tied neighbours the order may differ between them.
     """
     try:
