@@ -65,7 +65,7 @@ def residual_list(kind: str, targets):
 
     if kind == "icp":
         return [ICP()]
-    from splatreg.api import default_residuals
+    from splatreg.pipelines.register import default_residuals
     from splatreg.quality import resolve_quality
 
     return default_residuals(targets[0], resolve_quality("full"))

@@ -108,7 +108,7 @@ def errors(P: np.ndarray, GT: np.ndarray, names) -> dict:
 
 
 def measure_edges(scans, P0):
-    from splatreg.api import register
+    from splatreg.pipelines.register import register
     from splatreg.residuals import ICP
 
     res = [ICP(point_to_plane=True, trim=0.4)]
@@ -122,7 +122,7 @@ def measure_edges(scans, P0):
 
 
 def splatreg_joint(scans, rel, P0, robust, repeats):
-    from splatreg.bundle import bundle_register
+    from splatreg.pipelines.bundle import bundle_register
 
     def run():
         t0 = time.perf_counter()
@@ -163,7 +163,7 @@ def open3d_multiway(pts, rel, chain):
 
 
 def _tree_edges(n):
-    from splatreg.bundle import spanning_tree
+    from splatreg.pipelines.bundle import spanning_tree
 
     return {(i, j) for _, i, j in spanning_tree(n, EDGES)}
 
@@ -179,7 +179,7 @@ def main():
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from splatreg.bundle import pairwise_consistency
+    from splatreg.pipelines.bundle import pairwise_consistency
 
     conf = read_conf()
     names = list(conf)

@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from splatreg.align_features import FeaturesUnavailable, feature_align, robust_feature_align
+from splatreg.init.features import FeaturesUnavailable, feature_align, robust_feature_align
 from splatreg.synthetic import make_pair, pose_error
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stanford_bunny"
@@ -90,7 +90,7 @@ def _as_gaussians(x):
 def _fast_lm(tgt, src, transform, voxel=None):
     """register(init="fast") + the LM on point-to-plane ICP, its correspondences capped at the
     same 1.5 voxels as the Open3D peer's ICP (partial-overlap scans need the cap)."""
-    from splatreg.api import register
+    from splatreg.pipelines.register import register
     from splatreg.residuals.icp import ICP
 
     tgt, src = _as_gaussians(tgt), _as_gaussians(src)

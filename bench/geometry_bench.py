@@ -12,7 +12,7 @@ Sections (``--sections sdf,dedupe``; both by default):
   Compile time (first call minus a warm call) is reported apart from the warm run time (median
   of ``--repeats``, ``block_until_ready``); ``x full`` is the full field's warm time over the
   case's; ``|d - d_full| / sigma`` is the median deviation of the truncated proxy.
-* ``dedupe`` -- :func:`splatreg.fuse.voxel_dedupe` and :func:`splatreg.fuse.knn_dedupe`
+* ``dedupe`` -- :func:`splatreg.pipelines.fuse.voxel_dedupe` and :func:`splatreg.pipelines.fuse.knn_dedupe`
   (``use_index=True``) on a 2 x 100k concatenation (``--quick`` 2 x 20k) of two independent
   samplings of the same object, with the voxel / radius from ``auto_voxel_size`` /
   ``auto_knn_radius`` of the first splat; Open3D's ``voxel_down_sample`` on the same means with
@@ -46,7 +46,7 @@ DEDUPE_CASES = ["voxel_dedupe", "knn_dedupe_index", "open3d_voxel_down_sample"]
 
 def _has_index() -> bool:
     try:
-        import splatreg.spatial_index  # noqa: F401
+        import splatreg.search.index  # noqa: F401
     except ImportError:
         return False
     return True
@@ -97,7 +97,7 @@ def bench_sdf(n: int, repeats: int) -> list[dict]:
          None),
     ]
     if _has_index():
-        from splatreg.spatial_index import build_index
+        from splatreg.search.index import build_index
 
         t0 = time.perf_counter()
         index = jax.block_until_ready(build_index(q))
@@ -141,7 +141,7 @@ def _kdtree_row(q: np.ndarray, p: np.ndarray, repeats: int, t_full: float) -> di
 
 def _dedupe_data(n: int):
     from splatreg.core.types import concat_gaussians
-    from splatreg.fuse import auto_knn_radius, auto_voxel_size
+    from splatreg.pipelines.fuse import auto_knn_radius, auto_voxel_size
     from splatreg.synthetic import sample_surface, splat_from_surface
 
     g1 = splat_from_surface(sample_surface(SHAPE, n, seed=0), seed=0)
@@ -154,7 +154,7 @@ def dedupe_worker(case: str, n: int) -> dict:
 
     import jax
 
-    from splatreg.fuse import knn_dedupe, voxel_dedupe
+    from splatreg.pipelines.fuse import knn_dedupe, voxel_dedupe
 
     cat, voxel, radius = _dedupe_data(n)
     jax.block_until_ready(cat.means)

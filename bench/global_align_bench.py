@@ -1,4 +1,4 @@
-"""Global init benchmark: splatreg.align.global_align next to Open3D and small_gicp.
+"""Global init benchmark: splatreg.init.global_sweep.global_align next to Open3D and small_gicp.
 
 Pairs come from :func:`splatreg.synthetic.make_pair` (the asymmetric object, independent surface
 samplings, position noise ``0.3 %`` of the bbox diagonal, ``5 %`` uniform outliers in the source,
@@ -44,7 +44,7 @@ def make(n: int, deg: float, seed: int):
 def time_global(sizes, repeats: int) -> list[dict]:
     import jax
 
-    from splatreg.align import global_align
+    from splatreg.init.global_sweep import global_align
 
     rows, compile_s = [], None
     for n in sizes:
@@ -113,7 +113,7 @@ def peer_small_gicp(tgt, src, diag):
 
 
 def ours(tgt, src, diag):
-    from splatreg.align import global_align
+    from splatreg.init.global_sweep import global_align
 
     return np.asarray(global_align(tgt, src)[0], np.float64)
 

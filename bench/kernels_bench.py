@@ -8,7 +8,7 @@
   first iterations, off the anchor surface: rotated 10 and 30 degrees about the centroid
   (``rot10`` / ``rot30``) and shifted by 5% of the bounding-box diagonal (``offset5%``); these
   rows compare splatreg, cKDTree and Open3D's batched search only. Methods: splatreg's
-  :class:`~splatreg.spatial_index.SpatialIndex` (``build_index`` + ``knn_query``), scipy's
+  :class:`~splatreg.search.index.SpatialIndex` (``build_index`` + ``knn_query``), scipy's
   ``cKDTree`` (build + ``query``, its default single worker), Open3D's ``KDTreeFlann`` (build +
   one ``search_knn_vector_3d`` call per query, the Python loop its API requires) and Open3D's
   batched ``core.nns.NearestNeighborSearch`` (build + ``knn_search``). Times are the best of
@@ -120,7 +120,7 @@ def _splatreg_knn(anchors, queries, k: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from splatreg.spatial_index import build_index, knn_query
+    from splatreg.search.index import build_index, knn_query
 
     a, q = jnp.asarray(anchors), jnp.asarray(queries)
 

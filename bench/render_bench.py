@@ -209,7 +209,7 @@ def _loc_scene(scene, n, width):
     import numpy as np
 
     import splatreg
-    from splatreg.cameras import look_at, orbit_pose, pinhole_intrinsics
+    from splatreg.render.cameras import look_at, orbit_pose, pinhole_intrinsics
     from splatreg.core.types import Frame
     from splatreg.synthetic import asymmetric_object, room_scene
 

@@ -24,6 +24,8 @@ import math
 import os
 from dataclasses import dataclass
 
+from splatreg.core.validation import check_int
+
 __all__ = ["QualityConfig", "resolve_quality"]
 
 # full-quality defaults (the documented QualityConfig defaults)
@@ -86,20 +88,15 @@ class QualityConfig:
 
     def __post_init__(self):
         if self.n_points is not None:
-            _check_int(self.n_points, "n_points", 1)
-        _check_int(self.jac_row_chunk, "jac_row_chunk", 1)
-        _check_int(self.sdf_chunk_size, "sdf_chunk_size", 1)
-        _check_int(self.knn, "knn", 3)
-        _check_int(self.max_iters, "max_iters", 0)
-        _check_int(self.refine_iters, "refine_iters", 0)
+            check_int(self.n_points, "QualityConfig.n_points", 1)
+        check_int(self.jac_row_chunk, "QualityConfig.jac_row_chunk", 1)
+        check_int(self.sdf_chunk_size, "QualityConfig.sdf_chunk_size", 1)
+        check_int(self.knn, "QualityConfig.knn", 3)
+        check_int(self.max_iters, "QualityConfig.max_iters", 0)
+        check_int(self.refine_iters, "QualityConfig.refine_iters", 0)
         if not isinstance(self.label, str):
             raise ValueError(
                 f"QualityConfig.label: expected a str, got {type(self.label).__name__}")
-
-
-def _check_int(v, name: str, lo: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"QualityConfig.{name}: expected an int >= {lo}, got {v!r}")
 
 
 def resolve_quality(quality="full", device=None, *, target_anchors=None, source_anchors=None):

@@ -14,7 +14,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.quality import QualityConfig
-from splatreg.residuals.base import Residual, _linearize_jit, _rows_jit, dof_of, prepare_state
+from splatreg.residuals.base import Residual, linearize_jit, rows_jit, dof_of, prepare_state
 
 __all__ = ["assert_residual_jacobian"]
 
@@ -56,8 +56,8 @@ def assert_residual_jacobian(residual, T, target, source, *, atol=1e-4, eps=1e-6
     dof = dof_of(transform)
     state = prepare_state(residual, target, source, quality=QualityConfig(), transform=transform)
     T = jnp.asarray(T)
-    rows, J = _linearize_jit(residual, T, state, transform)
-    rows_at = lambda T, s: _rows_jit(residual, T, s)  # noqa: E731
+    rows, J = linearize_jit(residual, T, state, transform)
+    rows_at = lambda T, s: rows_jit(residual, T, s)  # noqa: E731
     num, ok = [], np.asarray(rows.mask)
     for k in range(dof):
         d = jnp.zeros((dof,), T.dtype).at[k].set(eps)

@@ -1,4 +1,4 @@
-"""splatreg.align: super-Fibonacci sampling, Kabsch/Umeyama, and the global init sweep."""
+"""splatreg.init.global_sweep: super-Fibonacci sampling, Kabsch/Umeyama, and the global init sweep."""
 
 import jax
 import jax.numpy as jnp
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from splatreg import align
-from splatreg.align import global_align, kabsch_umeyama, super_fibonacci_quaternions
+from splatreg.init import global_sweep as align
+from splatreg.init.global_sweep import global_align, kabsch_umeyama, super_fibonacci_quaternions
 from splatreg.synthetic import Ellipsoid, Shape, make_pair, pose_error
 
 PROBES = Rotation.random(5000, random_state=0).as_quat(scalar_first=True)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from splatreg.align_features import (
+from splatreg.init.features import (
     FeaturesUnavailable, fast_init, feature_align, learned_feature_align, robust_feature_align,
     voxel_downsample,
 )
@@ -23,7 +23,7 @@ def _err(T, T_gt):
 def test_fast_gate_20_uniform_rotations():
     """The issue's gate: register(init="fast") (the FPFH + RANSAC seed, then the LM under the
     default residuals) recovers >= 19 of 20 uniformly drawn SO(3) rotations within 1 degree."""
-    from splatreg.api import register
+    from splatreg.pipelines.register import register
 
     Rs = Rotation.random(20, random_state=11).as_matrix()
     errs = []
@@ -236,7 +236,7 @@ def test_learned_rejects_malformed_model_output():
 @pytest.mark.slow
 def test_fast_gate_through_register_lm():
     """The gate as the issue states it: register(init="fast") + the LM, 19 of 20 within 1 deg."""
-    from splatreg.api import register
+    from splatreg.pipelines.register import register
 
     Rs = Rotation.random(20, random_state=11).as_matrix()
     ok = 0
@@ -253,7 +253,7 @@ def test_keypoint_radius_table_host_equals_device(dtype):
     the same table, exact duplicates (tied distances) and padding rows included."""
     import jax.numpy as jnp
 
-    from splatreg._feature_prep import _radius_table, _radius_table_device
+    from splatreg.init.keypoints import _radius_table, _radius_table_device
 
     rng = np.random.default_rng(7)
     b, n_valid = 512, 420
@@ -275,7 +275,7 @@ def test_keypoint_radius_table_matches_the_radius_search(n_valid):
     columns masked) equals geometry.fpfh.radius_neighbours on the real keypoints."""
     import jax.numpy as jnp
 
-    from splatreg._feature_prep import _FPFH_MAX_NN, _radius_table
+    from splatreg.init.keypoints import _FPFH_MAX_NN, _radius_table
     from splatreg.geometry.fpfh import radius_neighbours
 
     rng = np.random.default_rng(n_valid)

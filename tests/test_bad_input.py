@@ -215,7 +215,7 @@ def test_cli_error_is_a_line_of_its_own(tmp_path, capsys):
 def test_progress_notes_and_failures_end_the_open_line():
     import io
 
-    from splatreg.cli_register import Progress
+    from splatreg.cli.commands import Progress
 
     buf = io.StringIO()
     prog = Progress(stream=buf)

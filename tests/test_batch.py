@@ -15,9 +15,9 @@ import pytest
 
 import splatreg
 import splatreg.functional as F
-from splatreg import _tiled_nn as tn
+from splatreg.search import tiles as tn
 from splatreg import synthetic as syn
-from splatreg.batch import (
+from splatreg.pipelines.batch import (
     lm_solve_batch, register_batch, register_batch_fn, stack_objectives, unstack,
 )
 from splatreg.quality import QualityConfig
@@ -252,8 +252,8 @@ def test_batch_errors(pairs):
 
 
 def test_stack_pairs_pads_to_batch_buckets_and_unifies_scale_convention():
-    from splatreg import _conditioning as cond
-    from splatreg.batch import _stack_pairs
+    from splatreg.core import conditioning as cond
+    from splatreg.pipelines.batch import _stack_pairs
 
     t, s, _ = syn.make_pair("asymmetric", 100, seed=0)
     big, _, _ = syn.make_pair("asymmetric", 150, seed=1)
@@ -284,7 +284,7 @@ _SHARD_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     import splatreg.functional as F
     from splatreg import synthetic as syn
-    from splatreg.batch import register_batch, shard_batch
+    from splatreg.pipelines.batch import register_batch, shard_batch
     from splatreg.residuals import ICP
     devs = jax.devices()
     pairs = [syn.make_pair("asymmetric", 200 + 5 * i, rotation_deg=10.0, noise=0.0005,
@@ -328,8 +328,8 @@ def test_sharding_two_host_devices_matches_one_device():
 def test_functional_and_top_level_exports():
     assert F.register_batch is register_batch_fn
     assert F.lm_solve_batch is lm_solve_batch
-    assert F.register.__module__ == "splatreg.diffreg"
-    assert splatreg._EXPORTS["register_batch"] == "splatreg.batch"
+    assert F.register.__module__ == "splatreg.pipelines.diffreg"
+    assert splatreg._EXPORTS["register_batch"] == "splatreg.pipelines.batch"
     shell = splatreg.register_batch
     assert getattr(shell, "__wrapped__", shell) is register_batch  # torch_compat wraps it
 

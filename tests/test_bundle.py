@@ -1,4 +1,4 @@
-"""splatreg.pose_graph (the compiled joint solve) and splatreg.bundle (bundle_register,
+"""splatreg.solvers.pose_graph (the compiled joint solve) and splatreg.pipelines.bundle (bundle_register,
 pairwise_consistency): Jacobians vs finite differences, exact recovery, the robust gate, the
 ring gate through register, return conventions, errors, and the Stanford bunny gate."""
 
@@ -10,8 +10,8 @@ from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
 
 from conftest import BUNNY, require_data
-from splatreg import pose_graph as pg
-from splatreg.bundle import (BundleResult, auto_pairs, bundle_register, chain_poses,
+from splatreg.solvers import pose_graph as pg
+from splatreg.pipelines.bundle import (BundleResult, auto_pairs, bundle_register, chain_poses,
                              pairwise_consistency)
 from splatreg.core import lie
 from splatreg.core.types import Gaussians

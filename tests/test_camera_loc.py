@@ -9,7 +9,7 @@ import pytest
 from conftest import SPLATS, require_data
 
 import splatreg
-from splatreg.cameras import look_at, orbit_pose, pinhole_intrinsics
+from splatreg.render.cameras import look_at, orbit_pose, pinhole_intrinsics
 from splatreg.core.types import Frame
 from splatreg.render import render_gaussians
 from splatreg.synthetic import asymmetric_object, pose_error, room_scene
@@ -178,7 +178,7 @@ def test_coarse_explicit_candidates_and_mask():
 def test_coarse_sweep_uses_n_az_n_el_radius():
     """Without local rounds the seed sits on the n_az x n_el look-at sphere of the given radius
     (the final re-centring only turns the camera)."""
-    from splatreg.cameras import look_at_sphere
+    from splatreg.render.cameras import look_at_sphere
 
     g = asymmetric_object(N, seed=0, sh_degree=3)
     c = np.asarray(g.means, np.float64).mean(0)

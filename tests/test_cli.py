@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import SPLATS, require_data
 
-from splatreg import cli
+from splatreg.cli import app as cli
 from splatreg import synthetic as S
 
 

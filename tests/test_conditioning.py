@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from splatreg import _conditioning as cond
+from splatreg.core import conditioning as cond
 from splatreg import synthetic as syn
-from splatreg.api import register
+from splatreg.pipelines.register import register
 
 N = 1500
 

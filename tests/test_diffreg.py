@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from splatreg.diffreg import register_fn
+from splatreg.pipelines.diffreg import register_fn
 
 
 def _problem(seed=0, n_t=60, n_s=40, scale=1.0):

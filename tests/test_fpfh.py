@@ -169,7 +169,7 @@ def test_fpfh_dense_and_chunked_neighbour_sums_agree(cloud, monkeypatch):
 def _keypoint_cloud(seed=5):
     """An f32 voxel-keypoint cloud with PCA normals, padded like the feature pipeline's (rows
     past ``m`` masked), and its <= 100-neighbour radius table from the pipeline."""
-    from splatreg._feature_prep import _radius_table, voxel_downsample
+    from splatreg.init.keypoints import _radius_table, voxel_downsample
     from splatreg.geometry.normals import estimate_anchor_normals
 
     kp = voxel_downsample(_cloud(20000, seed=seed), 0.13)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from splatreg.core.types import Gaussians
-from splatreg.fuse import auto_knn_radius, auto_voxel_size, knn_dedupe, voxel_dedupe
+from splatreg.pipelines.fuse import auto_knn_radius, auto_voxel_size, knn_dedupe, voxel_dedupe
 
 
 def make(means, opacities, dtype=np.float64, log_scales=False, colors="sh", extras=True):
@@ -89,7 +89,7 @@ def test_knn_greedy_suppression_semantics():
 
 
 def test_knn_brute_and_indexed_paths_give_identical_survivors(rng):
-    pytest.importorskip("splatreg.spatial_index")
+    pytest.importorskip("splatreg.search.index")
     a = rng.uniform(0, 1, (1500, 3))
     b = a + rng.normal(scale=0.01, size=a.shape)
     means = np.r_[a, b, a[:100]]  # jittered copies plus exact duplicates

@@ -245,7 +245,7 @@ def test_shell_outputs_normal_vs_gradient(cloud):
 
 
 def test_index_path_equals_brute_path(cloud):
-    si = pytest.importorskip("splatreg.spatial_index")
+    si = pytest.importorskip("splatreg.search.index")
     q, n, w, p = cloud
     index = si.build_index(jnp.asarray(q))
     brute = gaussian_sdf_grad(splat(q), p, sigma=SIGMA, normals=n, trunc_sigmas=3.0, knn=30)

@@ -11,12 +11,12 @@ from hypothesis import strategies as st
 from numpy.lib.recfunctions import repack_fields
 from plyfile import PlyData, PlyElement
 
-import splatreg.io as sio
+import splatreg.io.ply as sio
 from conftest import SPLATS, require_data
 from splatreg.core.types import Gaussians, concat_gaussians
 from splatreg.io import from_gsplat, load_ply, save_ply, to_gsplat
-from splatreg.sh import SH_C0
-from splatreg.transform import apply_transform
+from splatreg.geometry.sh import SH_C0
+from splatreg.geometry.transform import apply_transform
 
 
 def vertex_bytes(path) -> bytes:

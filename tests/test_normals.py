@@ -132,7 +132,7 @@ def test_trained_donut_normals_follow_flat_gaussians_and_point_out():
 
 @pytest.mark.slow  # compiling the index's knn query dominates (~10 s); the branch is 2 lines
 def test_index_path_equals_kdtree_path(rng):
-    si = pytest.importorskip("splatreg.spatial_index")
+    si = pytest.importorskip("splatreg.search.index")
     p, _ = sphere(800, rng)
     index = si.build_index(jnp.asarray(p))
     np.testing.assert_allclose(estimate_anchor_normals(p, 12, index=index),
@@ -158,7 +158,7 @@ def test_host_self_knn_is_exact(backend, monkeypatch):
     scipy's cKDTree otherwise; both equal brute force."""
     import sys
 
-    from splatreg.geometry._search import host_self_knn
+    from splatreg.search.host import host_self_knn
 
     if backend == "scipy":
         monkeypatch.setitem(sys.modules, "pykdtree.kdtree", None)  # import fails -> cKDTree

@@ -1,4 +1,4 @@
-"""splatreg.object_pose: ADD / ADD-S / AUC against brute force, the object-pose gate on full and
+"""splatreg.pipelines.object_pose: ADD / ADD-S / AUC against brute force, the object-pose gate on full and
 40 % occluded views, symmetric and occluded-ambiguous cases, the tracker, and bad inputs.
 
 Synthetic objects are scaled to ~20 cm (a YCB-sized object) so the YCB-Video AUC convention
@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from splatreg.core.types import Frame
-from splatreg.object_pose import (ObjectPose, ObjectPoseEstimator, add_auc, add_metric,
+from splatreg.pipelines.object_pose import (ObjectPose, ObjectPoseEstimator, add_auc, add_metric,
                                   adds_metric, estimate_object_pose, view_ambiguity)
 from splatreg.synthetic import (add_noise, asymmetric_object, crop, pose_error, random_rotation,
                                 symmetric_object, transform_gaussians)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import splatreg
-from splatreg.cameras import camera_ring, look_at, pinhole_intrinsics, source_cameras
+from splatreg.render.cameras import camera_ring, look_at, pinhole_intrinsics, source_cameras
 from splatreg.core.types import Gaussians
 from splatreg.residuals import photometric as ph
 from splatreg.residuals.base import prepare_state
@@ -100,7 +100,7 @@ def _blob_splat(n=120, seed=0, dtype=np.float64):
 
 
 def _moved(g, T):
-    from splatreg.transform import apply_transform
+    from splatreg.geometry.transform import apply_transform
 
     return apply_transform(g, np.linalg.inv(T))
 
@@ -233,7 +233,7 @@ def test_source_cameras_render_the_transformed_source():
     """Projecting T(source) from a camera == projecting the source from source_cameras (Sim(3)),
     and SH colours of the moved splat (SH rotated) == colours of the unmoved one there."""
     from splatreg.render.projection import splat_colors
-    from splatreg.transform import apply_transform
+    from splatreg.geometry.transform import apply_transform
 
     rng = np.random.default_rng(1)
     g = Gaussians(means=jnp.asarray(rng.normal(size=(50, 3))),
@@ -356,7 +356,7 @@ def test_register_checks_the_stage_before_its_geometric_solve(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("the geometric solve should not start")
 
-    monkeypatch.setattr(splatreg.api, "_solve", boom)
+    monkeypatch.setattr(splatreg.pipelines.register, "_solve", boom)
     g = _blob_splat()
     bare = g.replace(colors=None)
     with pytest.raises(ValueError, match="source splat has no colours"):

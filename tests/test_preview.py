@@ -9,7 +9,7 @@ import splatreg
 from splatreg import cli
 from splatreg.core.types import RegisterResult
 from splatreg.io import save_ply
-from splatreg.preview import before_after_image, half_columns, save_before_after, write_png
+from splatreg.pipelines.preview import before_after_image, half_columns, save_before_after, write_png
 from splatreg.synthetic import make_pair
 
 PIL = pytest.importorskip("PIL.Image")
@@ -108,7 +108,7 @@ def plys(pair, tmp_path):
 
 def test_cli_align_preview(plys, tmp_path, monkeypatch):
     (t, s), T_gt = plys
-    monkeypatch.setattr(splatreg.api, "register",
+    monkeypatch.setattr(splatreg.pipelines.register, "register",
                         lambda *a, **k: RegisterResult(T=T_gt, converged=True, info={}))
     png = tmp_path / "align.png"
     assert cli.main(["align", t, s, "-o", str(tmp_path / "out.ply"), "--preview", str(png),
@@ -126,7 +126,7 @@ def test_cli_merge_preview(plys, tmp_path, monkeypatch):
                 progress(i, len(gs), RegisterResult(T=T_gt, scale=1.0, info={}))
         return gs[ref]
 
-    monkeypatch.setattr(splatreg.api, "merge", fake_merge)
+    monkeypatch.setattr(splatreg.pipelines.register, "merge", fake_merge)
     png = tmp_path / "merge.png"
     assert cli.main(["merge", t, s, "-o", str(tmp_path / "f.ply"), "--preview", str(png)]) == 0
     assert _read(png).shape[1] == 4 * PW + 24
@@ -138,7 +138,7 @@ def test_cli_preview_bad_folder_fails_before_registering(plys, tmp_path, monkeyp
     def boom(*a, **k):
         raise AssertionError("registration should not start")
 
-    monkeypatch.setattr(splatreg.api, "register", boom)
+    monkeypatch.setattr(splatreg.pipelines.register, "register", boom)
     code = cli.main(["align", t, s, "-o", str(tmp_path / "o.ply"), "--preview",
                      str(tmp_path / "missing" / "p.png")])
     assert code != 0 and "--preview" in capsys.readouterr().err

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 from scipy.spatial.transform import Rotation
 
-from splatreg.ransac import (
+from splatreg.init.ransac import (
     distinct_best, edge_consistent, match_features, ransac_hypotheses, rotation_angle_cos,
     score_hypotheses,
 )
@@ -208,8 +208,8 @@ def test_kabsch3_equals_the_svd_solution(with_scale):
     (the flipped-plane branch); collinear samples still give a proper rotation."""
     from scipy.spatial.transform import Rotation
 
-    from splatreg.align import kabsch_umeyama
-    from splatreg.ransac import kabsch3
+    from splatreg.init.global_sweep import kabsch_umeyama
+    from splatreg.init.ransac import kabsch3
 
     rng = np.random.default_rng(0)
     n = 600

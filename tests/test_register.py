@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 import splatreg
 from splatreg import synthetic as syn
-from splatreg.api import Tracker, merge, register, track
+from splatreg.pipelines.register import Tracker, merge, register, track
 from splatreg.core.types import Gaussians
 from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior
 
@@ -103,15 +103,16 @@ def test_fixed_robust_scale_is_in_world_units():
 
 
 def test_rescaled_residuals_carry_robust_scales_into_the_normalised_frame():
-    from splatreg import _conditioning as cond
+    from splatreg.core import conditioning as cond
+    from splatreg.residuals.rescale import rescale_residual
 
     norm = cond.Normalizer(np.zeros(3), np.zeros(3), 4.0)
-    assert cond.rescale_residual(ICP(robust=Cauchy(2.0)), norm).robust.scale == 0.5
-    assert cond.rescale_residual(ICP(robust=("huber", 2.0)), norm).robust.scale == 0.5
-    sdf = cond.rescale_residual(SDF(sigma=2.0, robust=Huber(1.0)), norm)
+    assert rescale_residual(ICP(robust=Cauchy(2.0)), norm).robust.scale == 0.5
+    assert rescale_residual(ICP(robust=("huber", 2.0)), norm).robust.scale == 0.5
+    sdf = rescale_residual(SDF(sigma=2.0, robust=Huber(1.0)), norm)
     assert (sdf.sigma, sdf.robust.scale) == (0.5, 0.25)
-    assert cond.rescale_residual(ICP(robust="huber"), norm).robust == "huber"  # adaptive
-    prior = cond.rescale_residual(Prior(robust=Huber(3.0)), norm)  # dimensionless rows
+    assert rescale_residual(ICP(robust="huber"), norm).robust == "huber"  # adaptive
+    prior = rescale_residual(Prior(robust=Huber(3.0)), norm)  # dimensionless rows
     assert prior.robust.scale == 3.0
 
 
@@ -266,7 +267,7 @@ def test_merge_registers_fuses_and_dedupes():
 
 
 def test_tracker_warm_starts_and_resets(monkeypatch):
-    from splatreg import spatial_index as si_mod
+    from splatreg.search import index as si_mod
     from splatreg.residuals import target as target_mod
 
     calls = {"index": 0, "normals": 0}
@@ -322,7 +323,7 @@ def test_string_init_prepares_the_target_ahead_without_changing_the_result(monke
     """After a string init the solve's target preparation (k-NN lists, index, normals) runs in
     a thread during the init and is handed to the solve, and the pose is the one a solve
     preparing the target itself returns (bit for bit)."""
-    from splatreg import api
+    from splatreg.pipelines import register as api
     from splatreg.residuals import target as base
 
     target, source, _ = syn.make_pair("asymmetric", N, rotation_deg=40.0, noise=0.001, seed=8)
@@ -357,10 +358,10 @@ def test_feature_seeds_skip_the_coarse_stage_and_fallbacks_keep_it(monkeypatch):
     """After a feature seed (within a fraction of a keypoint voxel) the solve runs at full
     size from the start; a seed from a fallback (features unavailable -> "global") keeps the
     coarse stage of a cold start. Sources under 24k rows take the RANSAC seed unpolished."""
-    from splatreg import align_features as af
-    from splatreg import api
+    from splatreg.init import features as af
+    from splatreg.pipelines import register as api
 
-    from splatreg import align
+    from splatreg.init import global_sweep as align
 
     target, source, T = syn.make_pair("asymmetric", 20000, rotation_deg=10.0, noise=0.001,
                                       seed=2)

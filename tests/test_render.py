@@ -13,7 +13,7 @@ import splatreg
 from splatreg.core.lie import retract, se3_exp
 from splatreg.core.types import Gaussians
 from splatreg.render import capacity_bucket, count_overlaps, render, render_gaussians
-from splatreg.sh import eval_sh
+from splatreg.geometry.sh import eval_sh
 
 W, H = 24, 20  # not a multiple of the tile: exercises padding / cropping
 TILE = 8

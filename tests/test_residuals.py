@@ -11,7 +11,7 @@ from splatreg.core import lie
 from splatreg.quality import QualityConfig
 from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior, Residual
 from splatreg.residuals.base import (
-    _rows_jit, map_rows, plane_jacobian, point_jacobian, prepare_state, resolve_robust,
+    rows_jit, map_rows, plane_jacobian, point_jacobian, prepare_state, resolve_robust,
     sample_rows,
 )
 from splatreg.testing import assert_residual_jacobian
@@ -54,7 +54,7 @@ class CorrJ(Corr):
 
 def _rows(res, state, T=None):
     """Rows through the same compiled function the residual's own ``residual`` uses."""
-    return _rows_jit(res, jnp.eye(4) if T is None else T, state)
+    return rows_jit(res, jnp.eye(4) if T is None else T, state)
 
 
 def _corr(n=100, seed=0):

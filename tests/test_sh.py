@@ -1,4 +1,4 @@
-"""splatreg.sh: basis vs an independent (scipy) construction, evaluation, Wigner-D rotation."""
+"""splatreg.geometry.sh: basis vs an independent (scipy) construction, evaluation, Wigner-D rotation."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.special import sph_harm_y
 
-from splatreg.sh import (
+from splatreg.geometry.sh import (
     SH_C0, eval_sh, rgb_to_sh, rotate_sh, sh_basis, sh_degree_of, sh_rotation_matrix, sh_to_rgb,
 )
 

@@ -15,8 +15,8 @@ import splatreg
 from splatreg.core.types import Gaussians
 from splatreg.functional import knn_query as f_knn_query
 from splatreg.functional import nearest as f_nearest
-from splatreg.spatial_index import SpatialIndex, _knn_jit, build_index, knn_query, nearest
-from splatreg._knn import select_k
+from splatreg.search.index import SpatialIndex, _knn_jit, build_index, knn_query, nearest
+from splatreg.search.exact import select_k
 
 M, Q = 512, 200
 F32 = np.float32
@@ -452,7 +452,7 @@ def test_errors_name_the_problem(clouds):
 
 def test_public_exports():
     assert splatreg.SpatialIndex is SpatialIndex
-    assert splatreg.spatial_index.knn_query is knn_query
+    assert splatreg.search.index.knn_query is knn_query
     assert f_knn_query is knn_query and f_nearest is nearest
 
 
@@ -528,8 +528,8 @@ def test_large_off_surface_match_ckdtree(kind):
 def test_host_sorted_build_equals_the_traced_build(clouds):
     """Concrete points sort on the host (one NumPy sort of ``key << 32 | index``), traced ones
     with the in-graph radix sort: the same stable permutations, so the same index."""
-    from splatreg import _grid
-    from splatreg.spatial_index import _build, _build_traced
+    from splatreg.search import grid as _grid
+    from splatreg.search.index import _build, _build_traced
 
     rng = np.random.default_rng(4)
     keys = jnp.asarray(rng.integers(0, 50, 3000), jnp.int32)  # many ties
@@ -547,7 +547,7 @@ def test_host_sorted_build_equals_the_traced_build(clouds):
 def test_index_with_measured_spacing_is_exact(clouds):
     """An index whose cell / spacing come from the caller (the residuals measure them on the
     target's k-NN lists) answers exactly, keeps the given spacing, and rejects a bad cell."""
-    from splatreg.spatial_index import index_with_spacing
+    from splatreg.search.index import index_with_spacing
 
     pts = clouds["surface"][0]
     q = clouds["surface"][1]

@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 import splatreg  # noqa: E402
 from splatreg.core.types import Gaussians, RegisterResult  # noqa: E402
-from splatreg.torch_compat import (  # noqa: E402
+from splatreg.core.torch_compat import (  # noqa: E402
     to_jax, to_torch, torch_compat, torch_compat_methods, uses_torch,
 )
 
@@ -268,7 +268,7 @@ def test_flat_surface_wraps_functions_not_classes():
 
     assert splatreg.concat_gaussians.__wrapped__ is types.concat_gaussians
     assert splatreg.Gaussians is types.Gaussians and splatreg.RegisterResult is types.RegisterResult
-    assert splatreg.torch_compat.torch_compat is torch_compat
+    assert splatreg.core.torch_compat.torch_compat is torch_compat
     g = splatreg.concat_gaussians([_splat_torch(4, torch.float64), _splat_torch(3, torch.float64)])
     assert isinstance(g.means, torch.Tensor) and g.means.dtype == torch.float64 and len(g) == 7
 
@@ -430,16 +430,16 @@ def test_flat_surface_function_with_torch_matches_jax(name):
 
 # the functions the API reference documents at their module paths
 _DOCUMENTED = [
-    "splatreg.api.register", "splatreg.api.merge", "splatreg.bundle.bundle_register",
-    "splatreg.bundle.pairwise_consistency", "splatreg.object_pose.estimate_object_pose",
-    "splatreg.object_pose.add_metric", "splatreg.object_pose.adds_metric",
-    "splatreg.object_pose.add_auc", "splatreg.camera_loc.localize_camera",
-    "splatreg.camera_loc.coarse_localize_camera", "splatreg.io.load_ply", "splatreg.io.save_ply",
+    "splatreg.pipelines.register.register", "splatreg.pipelines.register.merge", "splatreg.pipelines.bundle.bundle_register",
+    "splatreg.pipelines.bundle.pairwise_consistency", "splatreg.pipelines.object_pose.estimate_object_pose",
+    "splatreg.pipelines.object_pose.add_metric", "splatreg.pipelines.object_pose.adds_metric",
+    "splatreg.pipelines.object_pose.add_auc", "splatreg.pipelines.camera_loc.localize_camera",
+    "splatreg.pipelines.camera_loc.coarse_localize_camera", "splatreg.io.load_ply", "splatreg.io.save_ply",
     "splatreg.io.from_gsplat", "splatreg.io.to_gsplat",
     "splatreg.geometry.gaussian_sdf.gaussian_sdf",
-    "splatreg.geometry.gaussian_sdf.gaussian_sdf_grad", "splatreg.fuse.voxel_dedupe",
-    "splatreg.fuse.knn_dedupe", "splatreg.fuse.auto_voxel_size", "splatreg.fuse.auto_knn_radius",
-    "splatreg.spatial_index.build_index",
+    "splatreg.geometry.gaussian_sdf.gaussian_sdf_grad", "splatreg.pipelines.fuse.voxel_dedupe",
+    "splatreg.pipelines.fuse.knn_dedupe", "splatreg.pipelines.fuse.auto_voxel_size", "splatreg.pipelines.fuse.auto_knn_radius",
+    "splatreg.search.index.build_index",
 ]
 
 
@@ -454,9 +454,9 @@ def test_documented_module_paths_are_the_torch_compatible_functions(path):
 
 
 def test_documented_classes_wrap_their_array_methods():
-    from splatreg.api import Tracker
-    from splatreg.object_pose import ObjectPoseEstimator
-    from splatreg.spatial_index import SpatialIndex
+    from splatreg.pipelines.register import Tracker
+    from splatreg.pipelines.object_pose import ObjectPoseEstimator
+    from splatreg.search.index import SpatialIndex
 
     for cls, names in ((SpatialIndex, ["__init__", "knn", "knn_batch", "radius", "radius_batch",
                                        "region"]),
@@ -482,8 +482,8 @@ def test_module_level_validation_names_a_torch_array():
 
 
 def test_result_classes_come_back_as_tensors():
-    from splatreg.bundle import BundleResult
-    from splatreg.object_pose import ObjectPose
+    from splatreg.pipelines.bundle import BundleResult
+    from splatreg.pipelines.object_pose import ObjectPose
 
     op = to_torch(ObjectPose(np.eye(4), 1.0, True, {"ambiguity": {"s": np.ones(2)}}))
     assert isinstance(op.T, torch.Tensor) and op.T is op.T_SO

@@ -107,7 +107,7 @@ def test_from_and_to_gsplat_with_tensors(pair):
 
 
 def test_register_returns_torch_and_recovers_the_pose(pair):
-    from splatreg.api import register
+    from splatreg.pipelines.register import register
 
     target, source, T_gt = pair
     res = register(target, source, max_iters=ITERS)
@@ -125,9 +125,9 @@ def test_register_returns_torch_and_recovers_the_pose(pair):
 
 
 def test_merge_and_save_the_fused_splat(tmp_path, pair):
-    from splatreg.api import merge
+    from splatreg.pipelines.register import merge
     from splatreg.io import load_ply, save_ply
-    from splatreg.torch_compat import to_jax
+    from splatreg.core.torch_compat import to_jax
 
     target, source, _ = pair
     fused = merge([target, source], transform="se3", init=None, max_iters=ITERS)
@@ -141,7 +141,7 @@ def test_merge_and_save_the_fused_splat(tmp_path, pair):
 
 
 def test_tracker_with_torch_frames(pair):
-    from splatreg.api import Tracker
+    from splatreg.pipelines.register import Tracker
     from splatreg.residuals import ICP
 
     target, source, T_gt = pair
@@ -157,7 +157,7 @@ def test_tracker_with_torch_frames(pair):
 
 
 def test_estimate_object_pose_and_the_metrics(pair):
-    from splatreg.object_pose import add_auc, add_metric, adds_metric, estimate_object_pose
+    from splatreg.pipelines.object_pose import add_auc, add_metric, adds_metric, estimate_object_pose
 
     observation, model, T_gt = pair  # the model (object frame) seen in the scene
     op = estimate_object_pose(model, observation, init=torch.eye(4), max_iters=ITERS,
@@ -178,7 +178,7 @@ def test_estimate_object_pose_and_the_metrics(pair):
 
 @pytest.mark.slow  # the cold frame's ambiguity check and the tracked frame compile their own
 def test_object_pose_estimator_tracks_torch_observations(pair):
-    from splatreg.object_pose import ObjectPoseEstimator
+    from splatreg.pipelines.object_pose import ObjectPoseEstimator
 
     observation, model, T_gt = pair
     est = ObjectPoseEstimator(model, init=torch.eye(4))
@@ -194,7 +194,7 @@ def test_object_pose_estimator_tracks_torch_observations(pair):
 
 
 def test_bundle_register_returns_torch_poses(pair):
-    from splatreg.bundle import BundleResult, bundle_register
+    from splatreg.pipelines.bundle import BundleResult, bundle_register
 
     target, source, T_gt = pair
     poses, info = bundle_register([target, source], init=None, return_info=True,
@@ -211,7 +211,7 @@ def test_bundle_register_returns_torch_poses(pair):
 
 
 def test_spatial_index_queries_match_torch_brute_force(pair):
-    from splatreg.spatial_index import SpatialIndex, build_index
+    from splatreg.search.index import SpatialIndex, build_index
 
     target, source, _ = pair
     pts, q = target.means, source.means[:40]
@@ -241,7 +241,7 @@ def test_gaussian_sdf_with_tensors_matches_the_jax_path(pair):
     import jax.numpy as jnp
 
     from splatreg.geometry.gaussian_sdf import gaussian_sdf, gaussian_sdf_grad
-    from splatreg.torch_compat import to_jax
+    from splatreg.core.torch_compat import to_jax
 
     target, source, _ = pair
     q = source.means[:64]

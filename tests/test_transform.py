@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from splatreg.core import lie
 from splatreg.core.types import Gaussians
-from splatreg.sh import eval_sh
-from splatreg.transform import apply_transform
+from splatreg.geometry.sh import eval_sh
+from splatreg.geometry.transform import apply_transform
 
 N = 16
 

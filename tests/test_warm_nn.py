@@ -1,15 +1,15 @@
-"""Warm-started nearest neighbour (splatreg._warm_nn): always the exact answer, every tier."""
+"""Warm-started nearest neighbour (splatreg.search.warm): always the exact answer, every tier."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from splatreg import _warm_nn as wn
+from splatreg.search import warm as wn
 from splatreg.core import lie
 from splatreg.residuals.base import warm_match
 from splatreg.residuals.target import anchor_knn
-from splatreg.spatial_index import build_index, nearest
+from splatreg.search.index import build_index, nearest
 from splatreg.synthetic import make_pair
 
 
@@ -245,7 +245,7 @@ def test_anchor_knn_layout_with_scattered_padding():
 def test_knn_cell_matches_the_index_estimate():
     """The cell / spacing read off the k-NN lists estimate what the index's own strided-sample
     estimate does (same definitions), and degenerate lists give ``None``."""
-    from splatreg import _grid
+    from splatreg.search import grid as _grid
     from splatreg.residuals.target import knn_cell
 
     tp, mask, index, g, sp, T = _setup()
@@ -276,7 +276,7 @@ def test_nearest_within_certified_rows_are_exact(dtype):
     (same distance expression as the index), whatever its bound; with a bound above the true
     distance near the surface almost every row certifies; far-off queries and bounds wider
     than the box do not (never a wrong answer)."""
-    from splatreg.spatial_index import nearest_within
+    from splatreg.search.index import nearest_within
 
     tp, mask, index, g, sp, T = _setup(mask_every=5, dtype=dtype)
     q = lie.act(T, sp)
@@ -299,7 +299,7 @@ def test_nearest_within_certified_rows_are_exact(dtype):
 def box_case():
     """A 12k-anchor target with 16-anchor lists (no tier 2) and the warm search with the box
     tier, compiled once for every buffer size's case."""
-    from splatreg.spatial_index import nearest_within
+    from splatreg.search.index import nearest_within
 
     target, _, _ = make_pair("asymmetric", 12000, rotation_deg=10.0, noise=0.002, seed=3)
     tp, mask = jnp.asarray(target.means), jnp.ones(12000, bool)
@@ -343,7 +343,7 @@ def test_cell_anchor_starts_near_the_query_and_never_at_padding():
     """The first search's starts: a valid anchor a cell or so from a query near the surface
     (the nearest of eight bucket heads, so hash collisions with far cells lose); ``-1`` where
     the eight buckets around the query are empty."""
-    from splatreg.spatial_index import cell_anchor
+    from splatreg.search.index import cell_anchor
 
     tp, mask, index, g, sp, T = _setup(mask_every=4)
     q = lie.act(T, sp)

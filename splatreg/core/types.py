@@ -178,7 +178,7 @@ def _check_array_kind(x, name: str) -> None:
         raise TypeError(
             f"{name}: a {type(x).__module__}.{type(x).__name__} (dtype {x.dtype}) reached a "
             "JAX-only function; the documented splatreg functions convert torch tensors "
-            "themselves, or convert first with splatreg.torch_compat.to_jax"
+            "themselves, or convert first with splatreg.core.torch_compat.to_jax"
         ) from None
 
 

@@ -20,7 +20,8 @@ import numpy as np
 from splatreg.core.types import Frame, Gaussians, RegisterResult, validate_points
 
 __all__ = ["INIT_MODES", "check_option", "is_point_array", "points_as_gaussians", "point_spacing",
-           "geometry_degeneracy", "degenerate_reason", "flag_degenerate"]
+           "geometry_degeneracy", "degenerate_reason", "flag_degenerate", "check_int",
+           "as_positive_int", "points_of", "host_points", "mask_of"]
 
 # The string forms of ``init`` that ``register`` accepts (the API reference's list).
 INIT_MODES = ("fast", "global", "features", "robust", "learned")
@@ -139,3 +140,57 @@ def flag_degenerate(res: RegisterResult, target, source) -> RegisterResult:
         return res
     info = dict(res.info, degenerate=why, converged=False)
     return dataclasses.replace(res, converged=False, info=info)
+
+
+def check_int(v, name: str, lo: int) -> None:
+    """``ValueError`` naming ``name`` unless ``v`` is an int (not a bool) ``>= lo``."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
+
+
+def as_positive_int(x, name: str) -> int:
+    """A concrete positive Python int from ``x`` (an integral number; ``ValueError`` naming
+    ``name`` otherwise)."""
+    try:
+        ok = not isinstance(x, (bool, np.bool_)) and int(x) == x and int(x) >= 1
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name}: expected a positive integer, got {x!r}")
+    return int(x)
+
+
+def points_of(x, name: str):
+    """``(N, 3)`` points of a ``Gaussians`` (means), a ``Frame`` (point_cloud) or an array,
+    validated (``ValueError`` naming ``name``) and on the device."""
+    return jnp.asarray(host_points(x, f"{name} points"))
+
+
+def host_points(x, name: str, min_points: int = 1):
+    """The validated ``(N, 3)`` points (at least ``min_points``) of a ``Gaussians`` (means), a
+    ``Frame`` (point_cloud), an array or a torch tensor, as they are (a torch tensor as host
+    numpy)."""
+    if isinstance(x, Gaussians):
+        x = x.means
+    elif isinstance(x, Frame):
+        if x.point_cloud is None:
+            raise ValueError(f"{name}: the Frame has no point_cloud (these points are needed)")
+        x = x.point_cloud
+    elif hasattr(x, "detach") and hasattr(x, "cpu"):
+        x = x.detach().cpu().numpy()
+    elif not hasattr(x, "shape"):
+        x = np.asarray(x)
+    pts = validate_points(x, name, allow_empty=False)
+    if pts.shape[0] < min_points:
+        raise ValueError(f"{name}: need at least {min_points} points, got {pts.shape[0]}")
+    return pts
+
+
+def mask_of(mask, n: int, name: str):
+    """A boolean ``(n,)`` validity mask (all True for ``None``); ``ValueError`` on a bad shape."""
+    if mask is None:
+        return jnp.ones((n,), bool)
+    mask = jnp.asarray(mask)
+    if mask.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {tuple(mask.shape)}")
+    return mask.astype(bool)

@@ -28,7 +28,7 @@ the degenerate ``(0, 0, 0)`` feature. The two agree whenever no two points coinc
 
 The kernels work on a padded neighbour table ``(M, K)`` with a mask (fixed shapes, so jit and
 vmap apply; padded slots and masked rows never contribute). :func:`radius_neighbours` builds
-that table on the host through :class:`splatreg.spatial_index.SpatialIndex` (exact radius
+that table on the host through :class:`splatreg.search.index.SpatialIndex` (exact radius
 search, optionally capped to the ``max_nn`` nearest, Open3D's "hybrid" search), and
 :func:`compute_fpfh` is the validating shell over both.
 """
@@ -43,7 +43,7 @@ import numpy as np
 from jax import lax
 
 from splatreg.core.types import Gaussians, validate_points
-from splatreg.geometry._search import map_chunks
+from splatreg.search.host import map_chunks
 
 __all__ = [
     "FPFH_DIM", "pair_features", "spfh_histograms", "fpfh_features", "radius_neighbours",
@@ -239,7 +239,7 @@ def radius_neighbours(points, radius: float, *, max_nn: int | None = None, index
       radius: search radius (``|p_j - p_i| <= radius``, the point itself excluded).
       max_nn: keep only the ``max_nn`` nearest within the radius (Open3D's hybrid search);
         ``None`` keeps all (a pure radius search).
-      index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over ``points``
+      index: optional prebuilt :class:`splatreg.search.index.SpatialIndex` over ``points``
         (padded rows masked there are never neighbours). ``None`` builds one whose cell is
         ``radius``, so the index's grid serves the (exact) query from 3 cells a side.
       pad_to: the table width ``K`` is rounded up to a multiple of this (fewer compiles).
@@ -247,7 +247,7 @@ def radius_neighbours(points, radius: float, *, max_nn: int | None = None, index
     Returns ``(idx, mask)``: ``(M, K)`` int32 neighbour indices (nearest first, padding points
     at the row itself) and the ``(M, K)`` bool mask of real entries, both NumPy.
     """
-    from splatreg.spatial_index import build_index
+    from splatreg.search.index import build_index
 
     pts = np.asarray(points)
     m = pts.shape[0]
@@ -292,7 +292,7 @@ def compute_fpfh(points, normals, *, radius: float, max_nn: int | None = 100, in
       radius: neighbourhood radius, in the points' units (about 5 keypoint spacings is usual).
       max_nn: cap on the neighbours used per point (the nearest ones); ``None`` for a pure radius
         search. Open3D's ``KDTreeSearchParamHybrid(radius, max_nn)`` is the same neighbourhood.
-      index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over ``points``.
+      index: optional prebuilt :class:`splatreg.search.index.SpatialIndex` over ``points``.
 
     Returns ``(M, 33)`` descriptors (``jax.Array``, dtype of ``points``); see the module docstring.
 

@@ -31,7 +31,7 @@ all (every anchor beyond the truncation radius, or zero weights) the field falls
 nearest anchor: ``n~ = n_nearest`` and ``d = (p - q_nearest) . n_nearest``.
 
 **Truncation.** :func:`sdf_field_trunc` keeps, per query, the ``k`` nearest anchors (exact
-chunked brute force, or :func:`splatreg.spatial_index.knn_query` when an index is given -- the
+chunked brute force, or :func:`splatreg.search.index.knn_query` when an index is given -- the
 same neighbours either way) and zeroes the weight of those beyond ``trunc_sigmas * sigma``. All
 sums run over that set, so its gradient is the exact gradient of the truncated proxy; it equals
 the full field when ``k = M`` and the radius covers every anchor.
@@ -51,11 +51,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import validate_gaussians, validate_points
-from splatreg.geometry._search import _as_int, knn_brute, map_chunks, pairwise_sq_dists
+from splatreg.core.validation import as_positive_int
+from splatreg.search.host import knn_brute, map_chunks, pairwise_sq_dists
 from splatreg.core.validation import check_option
-from splatreg.torch_compat import torch_compat
+from splatreg.core.torch_compat import torch_compat
 
-__all__ = ["gaussian_sdf", "gaussian_sdf_grad", "sdf_field", "sdf_field_trunc"]
+__all__ = ["gaussian_sdf", "gaussian_sdf_grad", "sdf_field", "sdf_field_trunc", "field_inputs",
+           "trunc_block", "finalize_field"]
 
 _LOG_W_FLOOR = math.log(1e-12)
 _HI = jax.lax.Precision.HIGHEST  # no reduced-precision (TF32) contractions on GPU
@@ -68,7 +70,7 @@ def _ein(spec, *ops):
 # --------------------------------------------------------------------------- kernels
 
 
-def _prepare(anchors, normals, weights, points, anchor_mask):
+def field_inputs(anchors, normals, weights, points, anchor_mask):
     """Cast to the points' dtype; fold the validity mask into the per-anchor weights."""
     dt = points.dtype if jnp.issubdtype(points.dtype, jnp.floating) else jnp.float32
     q = jnp.asarray(anchors, dt)
@@ -79,7 +81,7 @@ def _prepare(anchors, normals, weights, points, anchor_mask):
     return jnp.asarray(points, dt), q, n, jnp.where(valid, om, 0), valid
 
 
-def _finalize(m0, u, cov, s, bc, log_w, a_near, n_near, inv_s2):
+def finalize_field(m0, u, cov, s, bc, log_w, a_near, n_near, inv_s2):
     """(d, n~, grad) from the weighted moments of one block of queries.
 
     ``m0`` (C,) relative weight sum, ``u`` (C,3) = p - q~, ``cov`` (C,3,3) = Cov_w, ``s`` (C,3) =
@@ -122,7 +124,7 @@ def _full_block(p, qc, feats, n, om, valid, inv_s2):
     return m0, p - qt, cov, s, bc, log_w, p - qc[i_near], n[i_near]
 
 
-def _trunc_block(p, idx, q, n, om, valid, inv_s2, r2):
+def trunc_block(p, idx, q, n, om, valid, inv_s2, r2):
     """Moments over each query's gathered neighbours ``idx`` (C, k), in relative coordinates."""
     m = q.shape[0]
     ok = (idx >= 0) & (idx < m)
@@ -148,7 +150,7 @@ def _trunc_block(p, idx, q, n, om, valid, inv_s2, r2):
 
 
 def _field_full(anchors, normals, weights, points, sigma, chunk_size, anchor_mask):
-    p, q, n, om, valid = _prepare(anchors, normals, weights, points, anchor_mask)
+    p, q, n, om, valid = field_inputs(anchors, normals, weights, points, anchor_mask)
     cnt = jnp.maximum(jnp.sum(valid), 1).astype(p.dtype)
     centre = jnp.sum(jnp.where(valid[:, None], q, 0), axis=0) / cnt
     qc = q - centre
@@ -157,14 +159,14 @@ def _field_full(anchors, normals, weights, points, sigma, chunk_size, anchor_mas
     inv_s2 = 1 / jnp.asarray(sigma, p.dtype) ** 2
 
     def block(xs):
-        return _finalize(*_full_block(xs[0], qc, feats, n, om, valid, inv_s2), inv_s2)
+        return finalize_field(*_full_block(xs[0], qc, feats, n, om, valid, inv_s2), inv_s2)
 
     return map_chunks(block, (p - centre,), chunk_size)
 
 
 def _field_trunc(anchors, normals, weights, points, sigma, k, trunc_sigmas, index, chunk_size,
                  anchor_mask):
-    p, q, n, om, valid = _prepare(anchors, normals, weights, points, anchor_mask)
+    p, q, n, om, valid = field_inputs(anchors, normals, weights, points, anchor_mask)
     sig = jnp.asarray(sigma, p.dtype)
     inv_s2 = 1 / sig**2
     r2 = (jnp.asarray(trunc_sigmas, p.dtype) * sig) ** 2
@@ -172,14 +174,14 @@ def _field_trunc(anchors, normals, weights, points, sigma, k, trunc_sigmas, inde
         def neighbours(x):
             return knn_brute(q, x, k, anchor_mask=anchor_mask, chunk_size=x.shape[0])[0]
     else:
-        from splatreg.spatial_index import knn_query
+        from splatreg.search.index import knn_query
 
         def neighbours(x):
             return knn_query(index, x, k)[0]
 
     def block(xs):
         idx = neighbours(xs[0])
-        return _finalize(*_trunc_block(xs[0], idx, q, n, om, valid, inv_s2, r2), inv_s2)
+        return finalize_field(*trunc_block(xs[0], idx, q, n, om, valid, inv_s2, r2), inv_s2)
 
     return map_chunks(block, (p,), chunk_size)
 
@@ -216,7 +218,7 @@ def sdf_field_trunc(anchors, normals, weights, points, sigma, *, k: int, trunc_s
 
     Arguments as :func:`sdf_field`, plus ``k`` (static, ``1 <= k <= M``), ``trunc_sigmas``
     (anchors beyond ``trunc_sigmas * sigma`` get zero weight; may be traced) and ``index``, an
-    optional :class:`splatreg.spatial_index.SpatialIndex` over ``anchors`` serving the top-k
+    optional :class:`splatreg.search.index.SpatialIndex` over ``anchors`` serving the top-k
     search (built with the same mask as ``anchor_mask``). Without an index the search is the
     exact chunked brute-force scan; the neighbour sets, hence the fields, are the same.
     """
@@ -247,7 +249,7 @@ def gaussian_sdf(gaussians, points, *, sigma, normals=None, trunc_sigmas=None, u
       use_opacity: multiply each kernel weight by ``sigmoid(opacities)`` (stored logits).
       knn: normal-estimation neighbourhood, and the truncated top-k size.
       chunk_size: queries per block, bounding the ``(chunk, M)`` intermediates.
-      index: optional :class:`splatreg.spatial_index.SpatialIndex` over the means serving the
+      index: optional :class:`splatreg.search.index.SpatialIndex` over the means serving the
         truncated top-k search (same result); ignored when ``trunc_sigmas`` is ``None``.
 
     Returns:
@@ -289,8 +291,8 @@ def _shell(gaussians, points, sigma, normals, trunc_sigmas, use_opacity, knn, ch
         raise ValueError("points: expected a floating dtype")
     _check_positive(sigma, "sigma")
     check_option(use_opacity, "use_opacity", (True, False))
-    knn = _as_int(knn, "knn")
-    chunk_size = _as_int(chunk_size, "chunk_size")
+    knn = as_positive_int(knn, "knn")
+    chunk_size = as_positive_int(chunk_size, "chunk_size")
     means = jnp.asarray(g.means, pts.dtype)
     m = int(means.shape[0])
     if normals is None:

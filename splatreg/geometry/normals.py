@@ -4,8 +4,8 @@
 when no normals are given. It runs once per target (outside any solver loop):
 
 1. **Neighbours.** The ``knn`` nearest anchors of every anchor (the anchor itself included):
-   through a prebuilt :class:`splatreg.spatial_index.SpatialIndex` when ``index`` is given,
-   otherwise an exact host k-d tree query (:func:`splatreg.geometry._search.host_self_knn`).
+   through a prebuilt :class:`splatreg.search.index.SpatialIndex` when ``index`` is given,
+   otherwise an exact host k-d tree query (:func:`splatreg.search.host.host_self_knn`).
 2. **PCA** (:func:`pca_normals`, a jit-able kernel): the unit eigenvector of the smallest
    eigenvalue of each neighbourhood's covariance. Its sign is arbitrary.
 3. **Orientation** (``orient=``):
@@ -36,7 +36,7 @@ import numpy as np
 
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.core.validation import check_option
-from splatreg.geometry._search import _as_int
+from splatreg.core.validation import as_positive_int
 
 __all__ = ["estimate_anchor_normals", "pca_normals", "orient_away_from"]
 
@@ -118,7 +118,7 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
       points: ``(M, 3)`` anchor positions, or a :class:`~splatreg.core.types.Gaussians` (its
         means are used).
       knn: neighbourhood size including the point itself (clamped to ``M``); must be >= 3.
-      index: optional prebuilt :class:`splatreg.spatial_index.SpatialIndex` over exactly these
+      index: optional prebuilt :class:`splatreg.search.index.SpatialIndex` over exactly these
         points, serving the neighbour search (same neighbours as the default exact KD-tree).
       orient: ``"propagate"`` (default, consistent over each connected k-NN component, outward on
         closed shapes) or ``"centroid"`` (each normal away from the centroid).
@@ -138,7 +138,7 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
     pts = points.means if isinstance(points, Gaussians) else points
     pts = validate_points(pts, "points", allow_empty=False)
     check_option(return_neighbours, "return_neighbours", (True, False))
-    knn = _as_int(knn, "knn")
+    knn = as_positive_int(knn, "knn")
     if knn < 3:
         raise ValueError(f"knn: a PCA normal needs at least 3 neighbours, got knn={knn}")
     if orient not in _ORIENT:
@@ -177,7 +177,7 @@ def _neighbours(pts, k: int, index) -> np.ndarray:
     if index is not None:
         idx, _ = index.knn(pts, k)
         return np.asarray(idx, np.int64)
-    from splatreg.geometry._search import host_self_knn
+    from splatreg.search.host import host_self_knn
 
     return host_self_knn(pts, k)[1].astype(np.int64)
 

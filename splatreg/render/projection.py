@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from splatreg.core.lie import quat_to_rotmat
-from splatreg.sh import eval_sh
+from splatreg.geometry.sh import eval_sh
 
 __all__ = ["Projected", "world_to_camera", "project_gaussians", "splat_colors"]
 
@@ -119,7 +119,7 @@ def splat_colors(colors, means, T_WC, sh_degree=None):
     """Per-Gaussian RGB seen from the camera ``T_WC``.
 
     ``colors (N, 3)`` is returned as is (RGB used directly). ``colors (N, K, 3)`` are SH
-    coefficients, evaluated with :func:`splatreg.sh.eval_sh` at the unit view direction
+    coefficients, evaluated with :func:`splatreg.geometry.sh.eval_sh` at the unit view direction
     ``(mean - camera_centre)`` in world coordinates, using the first ``(sh_degree + 1)^2``
     coefficients (all of them when ``sh_degree`` is None), then ``+ 0.5`` and clamped at 0 (the
     3DGS convention).

@@ -35,8 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
+from splatreg.residuals.blocks import (
+    map_rows, plane_jacobian, point_jacobian, sample_rows, spatial_order,
+)
+from splatreg.residuals.robust import Cauchy, Huber, RobustKernel, resolve_robust
+from splatreg.core.validation import mask_of, points_of
 from splatreg.residuals.target import (
-    PreparedTarget, TargetNeeds, anchor_normals, is_traced, mask_of, points_of, prepare_target,
+    PreparedTarget, TargetNeeds, anchor_normals, is_traced, prepare_target,
 )
 
 __all__ = [
@@ -44,6 +49,7 @@ __all__ = [
     "dof_of", "points_of", "mask_of", "sample_rows", "point_jacobian", "plane_jacobian", "map_rows",
     "anchor_normals", "PreparedResidual", "opt_int", "opt_float", "TargetNeeds",
     "PreparedTarget", "prepare_state", "spatial_order", "SearchResidual", "source_sample",
+    "rows_jit", "linearize_jit",
 ]
 
 _TRANSFORMS = {"se3": 6, "sim3": 7}
@@ -77,82 +83,6 @@ class Inputs(NamedTuple):
 
     target: Any
     source: Any
-
-
-# --------------------------------------------------------------------------- robust kernels
-
-
-class RobustKernel(eqx.Module):
-    """A robust loss on row norms ``e = ||r_i||`` applied by IRLS.
-
-    ``scale=None`` makes the scale adaptive: ``tuning * 1.4826 * median(e)`` over the valid rows
-    at the current linearisation point (a MAD-style noise estimate). A number fixes it, in the
-    residual's units.
-    """
-
-    scale: float | None = None
-
-    tuning = 1.0
-
-    def __check_init__(self):
-        if self.scale is not None and not _is_traced(self.scale):
-            s = float(np.asarray(self.scale))
-            if not (np.isfinite(s) and s > 0):
-                raise ValueError(f"{type(self).__name__}.scale: expected > 0, got {self.scale!r}")
-
-    @abc.abstractmethod
-    def rho(self, e, s):
-        """Loss of row norm ``e`` at scale ``s`` (``~ e^2 / 2`` for small ``e``)."""
-
-    @abc.abstractmethod
-    def irls_weight(self, e, s):
-        """IRLS weight ``rho'(e) / e``."""
-
-
-class Huber(RobustKernel):
-    """Huber: quadratic up to ``s``, linear beyond (``tuning = 1.345`` for adaptive scale)."""
-
-    tuning = 1.345
-
-    def rho(self, e, s):
-        return jnp.where(e <= s, 0.5 * e * e, s * (e - 0.5 * s))
-
-    def irls_weight(self, e, s):
-        return jnp.where(e <= s, jnp.ones_like(e), s / jnp.maximum(e, jnp.finfo(e.dtype).tiny))
-
-
-class Cauchy(RobustKernel):
-    """Cauchy / Lorentzian: ``s^2/2 log(1 + (e/s)^2)`` (``tuning = 2.3849`` for adaptive scale)."""
-
-    tuning = 2.3849
-
-    def rho(self, e, s):
-        return 0.5 * s * s * jnp.log1p((e / s) ** 2)
-
-    def irls_weight(self, e, s):
-        return 1.0 / (1.0 + (e / s) ** 2)
-
-
-_ROBUST = {"huber": Huber, "cauchy": Cauchy}
-
-
-def resolve_robust(spec) -> RobustKernel | None:
-    """``None`` / ``"none"`` -> no kernel; ``"huber"`` / ``"cauchy"`` -> adaptive-scale kernel;
-    ``("huber", scale)`` -> fixed scale; a :class:`RobustKernel` -> itself."""
-    if spec is None or isinstance(spec, RobustKernel):
-        return spec
-    if isinstance(spec, str):
-        key = spec.strip().lower()
-        if key == "none":
-            return None
-        if key in _ROBUST:
-            return _ROBUST[key]()
-    if isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[0], str):
-        if spec[0].strip().lower() in _ROBUST:
-            return _ROBUST[spec[0].strip().lower()](spec[1])
-    raise ValueError(
-        f"robust: expected None, 'huber', 'cauchy', (name, scale) or a RobustKernel, got {spec!r}"
-    )
 
 
 # --------------------------------------------------------------------------- Residual
@@ -299,99 +229,17 @@ def opt_float(v, owner: str, name: str, ok=lambda f: f > 0, desc: str = "> 0"):
     return f
 
 
-# --------------------------------------------------------------------------- shared helpers
-
-
-def sample_rows(points, mask, n_points, seed: int = 0):
-    """A deterministic random sample of ``n_points`` valid rows (all rows when ``None`` or when
-    there are fewer). Padded rows (``mask`` False) are never drawn while valid ones remain.
-
-    Returns ``(points (n, 3), mask (n,))``; jit-able (static ``n_points``).
-    """
-    N = points.shape[0]
-    if mask is None:
-        mask = jnp.ones((N,), bool)
-    if n_points is None or n_points >= N:
-        return points, mask
-    scores = jax.random.uniform(jax.random.PRNGKey(seed), (N,))
-    scores = jnp.where(mask, scores, 2.0)
-    _, idx = jax.lax.top_k(-scores, int(n_points))
-    return points[idx], mask[idx]
-
-
-def spatial_order(points, mask):
-    """Permutation putting the valid rows first, along a Hilbert curve over their bounding box
-    (the sort on the host when the inputs are concrete: the same permutation, faster on CPU)."""
-    from splatreg import _grid
-
-    if _is_traced(points) or _is_traced(mask):
-        return _grid.sort_perm(_order_keys(points, mask), 3 * _grid._ORDER_BITS + 1)
-    return jnp.asarray(_grid.host_sort_perm(_order_keys(points, mask)))
-
-
-@jax.jit
-def _order_keys(points, mask):
-    from splatreg import _grid
-
-    lo = jnp.min(jnp.where(mask[:, None], points, jnp.inf), 0)
-    hi = jnp.max(jnp.where(mask[:, None], points, -jnp.inf), 0)
-    ok = jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi))
-    lo, ext = jnp.where(ok, lo, 0), jnp.where(ok, jnp.max(hi - lo), 1)
-    top = (1 << _grid._ORDER_BITS) - 1
-    c = jnp.floor((points - lo) * (top / jnp.maximum(ext, jnp.finfo(points.dtype).tiny)))
-    c = jnp.clip(jnp.where(jnp.isfinite(c), c, 0), 0, top).astype(jnp.int32)
-    return jnp.where(mask, _grid.hilbert_codes(c), 1 << (3 * _grid._ORDER_BITS))
-
-
-def point_jacobian(sR, p, dof: int):
-    """``d(T Exp(delta) p)/d delta = sR [I, -[p]x, p]`` for source points ``p (n, 3)``:
-    ``(n, 3, dof)`` (dof 6 drops the scale column)."""
-    n = p.shape[0]
-    Jv = jnp.broadcast_to(sR, (n, 3, 3))
-    Jw = -jnp.einsum("ij,njk->nik", sR, lie.hat(p))
-    cols = [Jv, Jw]
-    if dof == 7:
-        cols.append((p @ sR.T)[:, :, None])
-    return jnp.concatenate(cols, -1)
-
-
-def plane_jacobian(sR, p, nvec, dof: int):
-    """``n^T d(T Exp(delta) p)/d delta`` for per-row vectors ``nvec (n, 3)``: ``(n, 1, dof)``.
-
-    With ``a = (sR)^T n``: ``[a, p x a, a . p]``.
-    """
-    a = nvec @ sR
-    cols = [a, jnp.cross(p, a)]
-    if dof == 7:
-        cols.append(jnp.sum(a * p, -1, keepdims=True))
-    return jnp.concatenate(cols, -1)[:, None, :]
-
-
-def map_rows(fn, arrays, chunk: int):
-    """Apply ``fn(*arrays) -> pytree of (n, ...)`` in row blocks of ``chunk`` (``lax.map``).
-
-    One call when ``n <= chunk``; otherwise rows are zero-padded to a multiple of ``chunk``, mapped
-    block by block (bounding the working set) and the padding dropped. Lossless.
-    """
-    n = arrays[0].shape[0]
-    if n <= chunk:
-        return fn(*arrays)
-    nb = -(-n // chunk)
-    pad = nb * chunk - n
-    blocks = [jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)).reshape((nb, chunk) + a.shape[1:])
-              for a in arrays]
-    out = jax.lax.map(lambda xs: fn(*xs), tuple(blocks))
-    return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:n], out)
+# --------------------------------------------------------------------------- search glue
 
 
 def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None,
                entry=None):
-    """Nearest target anchor of each ``T``-moved source row: :func:`splatreg._warm_nn.warm_nearest`
-    from ``prev`` over ``hop`` (``box``: its box tier, :func:`splatreg.spatial_index.nearest_within`
+    """Nearest target anchor of each ``T``-moved source row: :func:`splatreg.search.warm.warm_nearest`
+    from ``prev`` over ``hop`` (``box``: its box tier, :func:`splatreg.search.index.nearest_within`
     over the same index). ``prev`` ``None`` (a first search): from ``entry(q)`` starts
-    (:func:`splatreg.spatial_index.cell_anchor`: near the surface most rows then certify in a
+    (:func:`splatreg.search.index.cell_anchor`: near the surface most rows then certify in a
     few hops, far from it the buffers overflow into ``search``), else the exact ``search``."""
-    from splatreg._warm_nn import first_nearest, warm_nearest
+    from splatreg.search.warm import first_nearest, warm_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
     if prev is None:
@@ -406,10 +254,10 @@ _ENTRY_HOPS = 2  # tier-1 hops, at least, from cell_anchor starts (about a cell 
 
 def index_tiers(index) -> dict:
     """The keyword arguments of :func:`warm_match` that read ``index`` directly: the box tier
-    (:func:`splatreg.spatial_index.nearest_within`) and the first search's starts
-    (:func:`splatreg.spatial_index.cell_anchor`); none for another search structure (the batch
+    (:func:`splatreg.search.index.nearest_within`) and the first search's starts
+    (:func:`splatreg.search.index.cell_anchor`); none for another search structure (the batch
     path's tiles)."""
-    from splatreg.spatial_index import SpatialIndex, cell_anchor, nearest_within
+    from splatreg.search.index import SpatialIndex, cell_anchor, nearest_within
 
     if not isinstance(index, SpatialIndex):
         return {}
@@ -419,9 +267,9 @@ def index_tiers(index) -> dict:
 
 def greedy_match(T, source_points, hop, prev, hops: int = 4):
     """APPROXIMATE nearest target anchor of each ``T``-moved source row:
-    :func:`splatreg._warm_nn.greedy_nearest` over ``hop`` from ``prev`` (``None``: from a
+    :func:`splatreg.search.warm.greedy_nearest` over ``hop`` from ``prev`` (``None``: from a
     strided-anchor start)."""
-    from splatreg._warm_nn import greedy_nearest
+    from splatreg.search.warm import greedy_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
     return greedy_nearest(hop, q, prev, hops=hops)
@@ -442,7 +290,7 @@ class PreparedResidual(Residual):
 
     def sample_size(self, quality):
         """Source rows this term samples (``None``: every row). ``quality`` does not enter:
-        an explicit term is honoured as configured (:func:`splatreg.api.default_residuals`
+        an explicit term is honoured as configured (:func:`splatreg.pipelines.register.default_residuals`
         fills ``n_points`` from the quality policy). Terms of one solve with the same sample size
         share one sample, and so one correspondence search."""
         return getattr(self, "n_points", None)
@@ -456,7 +304,7 @@ class PreparedResidual(Residual):
     def match(self, T, state, prev, hops: int = 1, beyond=None):
         """``(idx (n,), dist (n,))``: the nearest target anchor of each transformed source row,
         warm-started from ``prev`` (the previous answers, or ``None``: exact search; ``hops``,
-        ``beyond``: see :func:`splatreg._warm_nn.warm_nearest`). Called only for terms whose
+        ``beyond``: see :func:`splatreg.search.warm.warm_nearest`). Called only for terms whose
         :meth:`has_search` is true; a subclass that returns true must implement it."""
         raise NotImplementedError(f"{type(self).__name__} has no correspondence search")
 
@@ -482,13 +330,13 @@ class PreparedResidual(Residual):
 
     def residual(self, T, target, source):
         T = jnp.asarray(T)
-        rows = _rows_jit(self, T, self._state(target, source, "sim3"))
+        rows = rows_jit(self, T, self._state(target, source, "sim3"))
         return jnp.where(rows.mask[:, None], rows.r, 0)
 
     def jacobian(self, T, target, source, transform: str = "se3"):
         """Closed-form ``(n, dim, dof)`` Jacobian (``dof`` from ``transform``)."""
         T = jnp.asarray(T)
-        rows, J = _linearize_jit(self, T, self._state(target, source, transform), transform)
+        rows, J = linearize_jit(self, T, self._state(target, source, transform), transform)
         return jnp.where(rows.mask[:, None, None], J, 0)
 
 
@@ -525,12 +373,12 @@ class SearchResidual(PreparedResidual):
 
 
 @eqx.filter_jit
-def _rows_jit(res, T, state):
+def rows_jit(res, T, state):
     return res.rows(T, state)
 
 
 @eqx.filter_jit
-def _linearize_jit(res, T, state, transform):
+def linearize_jit(res, T, state, transform):
     return res.linearize(T, state, transform)
 
 

@@ -2,8 +2,8 @@
 
 For each source sample ``p_i`` at pose ``T``: ``q_i = T p_i``, its nearest target point ``y_i``
 (re-found every iteration, exactly: inside the LM from the previous iteration's answers over the
-target's k-NN lists with a distance certificate, :mod:`splatreg._warm_nn`, falling back to the
-target's :class:`splatreg.spatial_index.SpatialIndex`; a plain exact ``k = 1`` index query
+target's k-NN lists with a distance certificate, :mod:`splatreg.search.warm`, falling back to the
+target's :class:`splatreg.search.index.SpatialIndex`; a plain exact ``k = 1`` index query
 otherwise) and
 
 * point-to-point: ``r_i = q_i - y_i``, ``dr/d delta = sR [I, -[p_i]x, p_i]``;
@@ -37,7 +37,7 @@ from splatreg.residuals.base import (
     Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, plane_jacobian, opt_float,
     opt_int, point_jacobian, source_sample, warm_match,
 )
-from splatreg.spatial_index import nearest
+from splatreg.search.index import nearest
 
 __all__ = ["ICP", "ICPState"]
 
@@ -55,7 +55,7 @@ class ICPState(eqx.Module):
     max_distance: Any
     trim: Any
     overlap_distance: Any
-    hop: Any  # splatreg._warm_nn.HopGraph (warm-started search) or None
+    hop: Any  # splatreg.search.warm.HopGraph (warm-started search) or None
     chunk: int = eqx.field(static=True)
 
 
@@ -71,7 +71,7 @@ class ICP(SearchResidual):
             different distances share one compiled program.
         trim: keep only the closest ``trim`` fraction of pairs, in ``(0, 1]``; ``None`` = all.
         n_points: source samples (deterministic random subset); ``None`` = every source point
-            (the quality policy's ``n_points`` fills only :func:`splatreg.api.default_residuals`).
+            (the quality policy's ``n_points`` fills only :func:`splatreg.pipelines.register.default_residuals`).
         knn: normal-estimation neighbourhood (point-to-plane); ``None`` = the quality's ``knn``.
     """
 
@@ -128,7 +128,7 @@ class ICP(SearchResidual):
 
     def _search(self, index, q, cap=None):
         """Nearest target anchor of each query: ``(idx (Q,), dist (Q,))`` (exact within
-        ``cap``, the rejection distance: see :func:`splatreg.spatial_index.nearest`)."""
+        ``cap``, the rejection distance: see :func:`splatreg.search.index.nearest`)."""
         return nearest(index, q, cap)
 
     def _correspond(self, T, p, state: ICPState, dof: int, found=None):

@@ -26,13 +26,13 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.core.types import Gaussians
-from splatreg.geometry.gaussian_sdf import _finalize, _trunc_block, sdf_field, sdf_field_trunc
-from splatreg.geometry.gaussian_sdf import _prepare as _sdf_inputs
+from splatreg.geometry.gaussian_sdf import finalize_field, trunc_block, sdf_field, sdf_field_trunc
+from splatreg.geometry.gaussian_sdf import field_inputs as _sdf_inputs
 from splatreg.residuals.base import (
     Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, opt_float, opt_int,
     plane_jacobian, source_sample, warm_match,
 )
-from splatreg.spatial_index import nearest
+from splatreg.search.index import nearest
 
 __all__ = ["SDF", "SDFState", "auto_sdf_sigma"]
 
@@ -53,7 +53,7 @@ class SDFState(eqx.Module):
     source_points: Any
     source_mask: Any
     graph: Any
-    hop: Any  # splatreg._warm_nn.HopGraph (warm-started search, graph mode) or None
+    hop: Any  # splatreg.search.warm.HopGraph (warm-started search, graph mode) or None
     k: int = eqx.field(static=True)
     chunk: int = eqx.field(static=True)
     sdf_chunk: int = eqx.field(static=True)
@@ -85,7 +85,7 @@ class SDF(SearchResidual):
             twice the target's median Gaussian scale (needs a ``Gaussians`` target).
         weight, robust: as :class:`~splatreg.residuals.base.Residual`.
         n_points: source samples (deterministic random subset); ``None`` = every source point
-            (the quality policy's ``n_points`` fills only :func:`splatreg.api.default_residuals`).
+            (the quality policy's ``n_points`` fills only :func:`splatreg.pipelines.register.default_residuals`).
         trunc_sigmas: ``None`` evaluates the full field (every anchor); a value keeps each
             query's ``k`` nearest anchors (through a spatial index) within
             ``trunc_sigmas * sigma`` -- the fast tracking path.
@@ -220,5 +220,5 @@ def _graph_field(state: SDFState, q, i=None):
         i, _ = nearest(state.index, q)
     inv_s2 = 1 / state.sigma**2
     r2 = (state.trunc_sigmas * state.sigma) ** 2
-    d, _, grad = _finalize(*_trunc_block(p, state.graph[i], a, n, om, valid, inv_s2, r2), inv_s2)
+    d, _, grad = finalize_field(*trunc_block(p, state.graph[i], a, n, om, valid, inv_s2, r2), inv_s2)
     return d, grad

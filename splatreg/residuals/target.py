@@ -5,8 +5,8 @@ terms ask for them (:class:`TargetNeeds`, from each term's ``target_needs(qualit
 
 * the exact k-NN lists of every anchor, sized to the largest ``k`` any term needs (a shorter
   neighbourhood is a prefix of these lists);
-* the :class:`~splatreg.spatial_index.SpatialIndex` (its cell measured on those lists);
-* the warm-search :class:`~splatreg._warm_nn.HopGraph` built from the lists;
+* the :class:`~splatreg.search.index.SpatialIndex` (its cell measured on those lists);
+* the warm-search :class:`~splatreg.search.warm.HopGraph` built from the lists;
 * anchor normals per ``(knn, orient)`` request, with the neighbour lists their PCA used.
 
 :func:`prepare_target` builds it; :func:`splatreg.solvers.base.prepare_objective` builds one per
@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from splatreg.core.types import Frame, Gaussians, validate_points
+from splatreg.core.validation import host_points, mask_of, points_of
 
 __all__ = ["TargetNeeds", "PreparedTarget", "prepare_target", "merge_needs", "anchor_knn",
-           "anchor_normals", "knn_cell", "points_of", "host_points", "mask_of", "is_traced"]
+           "anchor_normals", "knn_cell", "is_traced"]
 
 
 class TargetNeeds(NamedTuple):
@@ -115,7 +115,7 @@ def prepare_target(target, needs: TargetNeeds = TargetNeeds(), *, target_mask=No
 
 def _index(points, mask, dist):
     """The spatial index, its cell measured on the exact k-NN distances when there are any."""
-    from splatreg.spatial_index import build_index, index_with_spacing
+    from splatreg.search.index import build_index, index_with_spacing
 
     if dist is not None:
         measured = knn_cell(np.asarray(dist), np.asarray(mask, bool))
@@ -127,13 +127,13 @@ def _index(points, mask, dist):
 def _hop(points, mask, ids, dist, index):
     """The warm-search hop graph: from the host lists, else (traced points) from an exact index
     query of ``HOP_K`` neighbours; ``None`` when neither exists."""
-    from splatreg._warm_nn import HOP_K, hop_graph
+    from splatreg.search.warm import HOP_K, hop_graph
 
     if ids is not None:
         return hop_graph(points, mask, ids, dist)
     if index is None:
         return None
-    from splatreg.spatial_index import knn_query
+    from splatreg.search.index import knn_query
 
     q_ids, q_dist = knn_query(index, points, min(HOP_K, int(points.shape[0])))
     return hop_graph(points, mask, q_ids, q_dist)
@@ -145,38 +145,6 @@ def _hop(points, mask, ids, dist, index):
 def is_traced(x) -> bool:
     """Whether ``x`` is a JAX tracer (prepared inside ``jit`` / ``vmap``)."""
     return isinstance(x, jax.core.Tracer)
-
-
-def points_of(x, name: str):
-    """``(N, 3)`` points of a ``Gaussians`` (means), a ``Frame`` (point_cloud) or an array,
-    validated (``ValueError`` naming ``name``) and on the device."""
-    return jnp.asarray(host_points(x, f"{name} points"))
-
-
-def host_points(x, name: str):
-    """The validated, non-empty ``(N, 3)`` points of a ``Gaussians`` (means), a ``Frame``
-    (point_cloud), an array or a torch tensor, as they are (a torch tensor as host numpy)."""
-    if isinstance(x, Gaussians):
-        x = x.means
-    elif isinstance(x, Frame):
-        if x.point_cloud is None:
-            raise ValueError(f"{name}: the Frame has no point_cloud (these points are needed)")
-        x = x.point_cloud
-    elif hasattr(x, "detach") and hasattr(x, "cpu"):
-        x = x.detach().cpu().numpy()
-    elif not hasattr(x, "shape"):
-        x = np.asarray(x)
-    return validate_points(x, name, allow_empty=False)
-
-
-def mask_of(mask, n: int, name: str):
-    """A boolean ``(n,)`` validity mask (all True for ``None``); ``ValueError`` on a bad shape."""
-    if mask is None:
-        return jnp.ones((n,), bool)
-    mask = jnp.asarray(mask)
-    if mask.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {tuple(mask.shape)}")
-    return mask.astype(bool)
 
 
 # --------------------------------------------------------------------------- host k-NN work
@@ -205,10 +173,10 @@ def anchor_knn(points, mask, k: int):
     ``k' = min(k, M)``, nearest first; ``ids`` on the device, ``dist`` a host (numpy) array in
     the points' dtype. Each valid row lists itself first, then its nearest valid rows; when
     fewer than ``k'`` rows are valid its remaining columns name a padded row at distance ``inf``
-    (so :func:`splatreg._warm_nn.hop_graph` sees a list holding every valid row). A padded row
+    (so :func:`splatreg.search.warm.hop_graph` sees a list holding every valid row). A padded row
     lists only itself, at distance 0. Host-side
-    (:func:`splatreg.geometry._search.host_self_knn` over the valid rows only)."""
-    from splatreg.geometry._search import host_self_knn
+    (:func:`splatreg.search.host.host_self_knn` over the valid rows only)."""
+    from splatreg.search.host import host_self_knn
 
     m = np.asarray(mask, bool)
     pts = np.asarray(points)

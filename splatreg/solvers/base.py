@@ -179,8 +179,8 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
 
     The terms of each of ``objective.searches`` (an ICP and an SDF term over one source sample
     and target) share ONE nearest-neighbour search per pose; ``warm`` (an earlier evaluation's ``warm``)
-    starts each search from that pose's answers (:mod:`splatreg._warm_nn`: the answers stay
-    exact, only the cost changes; ``hops`` static, see :func:`splatreg._warm_nn.warm_nearest`).
+    starts each search from that pose's answers (:mod:`splatreg.search.warm`: the answers stay
+    exact, only the cost changes; ``hops`` static, see :func:`splatreg.search.warm.warm_nearest`).
     ``None`` searches from scratch. ``exact=False`` (static) runs each shared search as the
     residual's :meth:`~splatreg.residuals.base.PreparedResidual.approx_match` instead: ``hops``
     greedy steps over the target's k-NN lists, no exactness guarantee (a coarse stage).

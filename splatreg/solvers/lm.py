@@ -27,14 +27,14 @@ The trial pose's linearisation is reused as the next iterate's when accepted, so
 costs one correspondence search and one assembly. Terms that search the same target from the
 same source sample (the ICP and SDF terms of one solve) share one search per evaluation
 (:func:`~splatreg.solvers.base.evaluate`), warm-started from the previous iterate's answers
-(:mod:`splatreg._warm_nn`); shared arrays are passed to the compiled program once.
+(:mod:`splatreg.search.warm`); shared arrays are passed to the compiled program once.
 
 Coarse to fine (``run_lm(coarse=...)``, what ``register`` uses from a cold start):
 :func:`lm_solve_coarse_to_fine` first solves on every ``stride``-th source row with loose
 tolerances, then on all rows from that pose, in one compiled program. Far from the optimum the
 exact correspondence searches are slowest (queries off the surface, which no local certificate
 covers), so the coarse stage runs an APPROXIMATE search instead: greedy descent over the target's
-k-NN lists (:func:`splatreg._warm_nn.greedy_nearest`; about 98% of its answers are the exact
+k-NN lists (:func:`splatreg.search.warm.greedy_nearest`; about 98% of its answers are the exact
 ones, the rest a nearby anchor). Its pose only seeds the full stage, whose searches are exact,
 so the solution is still a fixed point of the exact nearest-neighbour problem.
 
@@ -68,7 +68,7 @@ from splatreg.solvers.base import (
 __all__ = [
     "LMParams", "LMResult", "lm_params", "lm_solve", "run_lm", "STOP_REASONS", "CONVERGED_REASONS",
     "lm_info", "initial_pose", "lm_solve_coarse_to_fine", "coarsen_objective",
-    "auto_coarse_stride",
+    "auto_coarse_stride", "check_max_iters",
 ]
 
 (RUNNING, CONVERGED_STEP, CONVERGED_COST, CONVERGED_GRADIENT, MAX_ITERS, NONFINITE,
@@ -342,7 +342,7 @@ def initial_pose(T0, dtype):
     return jnp.asarray(T0, dtype)
 
 
-def _check_max_iters(max_iters, default: int) -> int:
+def check_max_iters(max_iters, default: int) -> int:
     if max_iters is None:
         return default
     if isinstance(max_iters, bool) or not hasattr(max_iters, "__index__") or max_iters < 0:
@@ -358,7 +358,7 @@ def prepare_run(residuals, target, source, T0, *, transform, max_iters, quality,
                                      quality=quality, target_mask=target_mask,
                                      source_mask=source_mask, prepared_target=prepared_target)
     dtype = prepared_dtype(objective)
-    return objective, q, dtype, initial_pose(T0, dtype), _check_max_iters(max_iters, q.max_iters)
+    return objective, q, dtype, initial_pose(T0, dtype), check_max_iters(max_iters, q.max_iters)
 
 
 def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,

@@ -45,7 +45,7 @@ def transform_gaussians(g: Gaussians, T) -> Gaussians:
     (``q_R * q``), scales (times ``s``, or plus ``log s`` for log-scales).
 
     Colours are unchanged, which is exact for RGB and for this module's SH (higher bands zero);
-    for general SH use :func:`splatreg.transform.apply_transform`, which also rotates the bands.
+    for general SH use :func:`splatreg.geometry.transform.apply_transform`, which also rotates the bands.
     """
     g = validate_gaussians(g)
     T = _np(validate_transform(T))

@@ -1,0 +1,116 @@
+"""The steps every registration pipeline shares, written once: the initial pose between a
+conditioned pair (identity, a matrix, or a string init: ``"global"``, ``"fast"``,
+``"features"``, ``"robust"``, ``"learned"``) and the packaging of a normalised-frame pose and its
+``info`` into a :class:`~splatreg.core.types.RegisterResult` in the caller's frames and units.
+
+:func:`splatreg.register` and :func:`splatreg.register_batch` are the same sequence: condition
+each pair (:func:`splatreg.core.conditioning.condition_pair`), :func:`initial_pose`, solve,
+:func:`package`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from splatreg.core import conditioning as cond
+from splatreg.core.types import Gaussians, RegisterResult, validate_transform
+
+__all__ = ["INITS", "check_choice", "initial_pose", "string_init", "feature_init", "package",
+           "exact_similarity"]
+
+log = logging.getLogger("splatreg")
+
+INITS = ("fast", "global", "features", "robust", "learned")
+# init="fast": keypoint ICP steps polishing the RANSAC seed before the LM, only for sources of
+# more rows than this (an LM iteration costs in proportion to the source rows, a keypoint step
+# does not; the README's feature-init results measure both sides)
+_SEED_POLISH_ITERS = 2
+_SEED_POLISH_ROWS = 24576
+
+
+def check_choice(value, name, choices):
+    """``ValueError`` naming ``name`` and the valid ``choices`` unless ``value`` is one."""
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def _rows(x) -> int:
+    return len(x) if isinstance(x, Gaussians) else 0
+
+
+def initial_pose(init, cp: cond.Conditioned, transform):
+    """Resolve ``init`` to a pose between the conditioned clouds ``cp``, plus an info dict (in
+    the normalised frame; :meth:`~splatreg.core.conditioning.Normalizer.caller_info` maps it)."""
+    if init is None:
+        return cp.norm.to_normalized(np.eye(4)), {"init": "identity"}
+    if isinstance(init, str):
+        check_choice(init, "init", INITS)
+        return string_init(init, cp.target, cp.source, transform)
+    T0 = np.asarray(validate_transform(np.asarray(init, np.float64), "init"), np.float64)
+    return cp.norm.to_normalized(T0), {"init": "matrix"}
+
+
+def string_init(init, tn, sn, transform):
+    if init == "global":
+        from splatreg.init.global_sweep import global_align
+
+        t0 = time.perf_counter()
+        T, info = global_align(tn, sn, transform=transform)
+        return np.asarray(T, np.float64), {"init": "global", "init_info": info,
+                                             "init_s": time.perf_counter() - t0}
+    return feature_init(init, tn, sn, transform)
+
+
+def feature_init(init, tn, sn, transform):
+    from splatreg.init import features as af  # core dependencies only: always importable
+    t0 = time.perf_counter()
+    if init == "fast":
+        try:
+            # the LM refines the seed next: 0 or 2 overlap-aware ICP steps on the keypoints
+            # instead of feature_align's 8 (same accuracy after the LM)
+            polish = _SEED_POLISH_ITERS if _rows(sn) > _SEED_POLISH_ROWS else 0
+            T, info = af.fast_init(tn, sn, transform=transform, polish_iters=polish)
+        except af.FeaturesUnavailable as e:  # documented fallback: "global", then identity
+            log.info("init='fast': features unavailable (%s); falling back to 'global'", e)
+            from splatreg.init.global_sweep import global_align
+
+            try:
+                T, info = global_align(tn, sn, transform=transform)
+                info = dict(info, fallback="global", fallback_reason=str(e))
+            except ValueError as e2:
+                log.info("init='fast': global fallback failed (%s); using identity", e2)
+                T, info = np.eye(4), {"fallback": "identity", "fallback_reason": f"{e}; {e2}"}
+    elif init == "features":
+        T, info = af.feature_align(tn, sn, transform=transform, mode="features")
+    elif init == "robust":
+        T, info = af.robust_or_identity(tn, sn, transform=transform)
+    else:
+        T, info = af.learned_feature_align(tn, sn, transform=transform)
+    return np.asarray(T, np.float64), {"init": init, "init_info": info,
+                                       "init_s": time.perf_counter() - t0}
+
+
+def package(Tn, info, norm, transform, q, extra):
+    """The :class:`RegisterResult` of a normalised-frame pose ``Tn`` and its ``info`` (+ the
+    init's ``extra``), mapped once to the caller's frames and units by ``norm``."""
+    T = norm.from_normalized(Tn)
+    s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
+    T = exact_similarity(T, s)
+    info = norm.caller_info(dict(info, **extra))
+    info["quality"] = q.label
+    info["transform"] = transform
+    info["scale"] = s
+    return RegisterResult(T=T, scale=s, converged=bool(info.get("converged", False)), info=info)
+
+
+def exact_similarity(T, s: float):
+    """Re-project the linear part onto ``s * SO(3)`` (removes float32 solve round-off, so the
+    result is an exact rotation / similarity in float64)."""
+    T = np.array(T, np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3] / s)
+    T[:3, :3] = s * (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt)
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T

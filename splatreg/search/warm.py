@@ -1,0 +1,293 @@
+"""Warm-started exact nearest neighbour for the correspondence search of an LM loop (private).
+
+Between two LM iterations each source sample moves by a fraction of the target's point spacing,
+so its new nearest target anchor is almost always among the ``K`` nearest anchors of its previous
+one. :func:`warm_nearest` tests exactly those ``K`` candidates (the target's k-NN lists, prepared
+once per solve) and **certifies** each answer; only the queries it cannot certify go through the
+exact :func:`splatreg.search.index.nearest` search.
+
+Certificate. Let ``y`` be the previous nearest anchor of query ``q``, ``L(y)`` its k-NN list
+(itself included) and ``R(y)`` the distance from ``y`` to the last anchor of the list, so every
+anchor closer than ``R(y)`` to ``y`` is in ``L(y)``. Let ``d`` be the distance from ``q`` to the
+best candidate of ``L(y)``. The true nearest anchor ``y*`` satisfies ``|q - y*| <= d``, hence
+``|y* - y| <= d + |q - y|``; when ``d + |q - y| < R(y)`` (checked with a relative margin far above
+the rounding of the three computed distances) ``y*`` lies in ``L(y)`` and the answer is exact.
+A list that contains a masked anchor (fewer valid anchors than ``K``) holds every valid anchor:
+its radius is infinite.
+
+Tiers: (1) every query tests the first ``HOP_K`` (16) anchors of its start's list, ``hops``
+times (each hop from the best so far; the certificate uses the last centre); (2) the uncertified
+ones, compacted into a buffer of ``Q / 16`` rows, test the whole list of their best when it is
+longer than ``HOP_K`` (``k`` anchors: a larger certified radius; ``max(1, hops - 1)`` hops);
+(3) with a ``box`` search (:func:`splatreg.search.index.nearest_within`), what is still
+uncertified, compacted into 64, 256, 512 or ``Q / 16`` rows, tests the anchors of the grid
+cells within its best distance so far (a box of at most 4 cells a side and 256 anchors,
+certified by its walls);
+(4) the rest (queries far from every anchor, dense boxes), compacted into 16, 64 or 128 rows
+when they fit, else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor
+(brute force), or, when more remain, goes through the exact ``search``. When tier 1 leaves
+more rows than the tier-2 buffer holds (a first iteration, a large step, or a partial
+overlap's rows off the target surface), those rows alone go through ``search``. Either way
+``search`` runs on the uncertified rows only, ``Q / 16`` at a time (one compiled search shape
+per solve: each extra shape would add seconds to the first call). So the answer always
+equals the exact search's (distances are computed with the same expression; among exactly tied
+anchors the returned one may differ), and the cost follows how far the queries moved. A caller
+that rejects every pair beyond a cap passes it as ``beyond`` and a ``search`` capped there
+(:func:`splatreg.search.index.nearest`), which stops at the cap for the rows off the overlap.
+
+:func:`greedy_nearest` is the approximate variant for a coarse stage: tier 1's hops without the
+certificate or any fallback (from a strided-anchor entry when there is no previous answer).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "greedy_nearest"]
+
+HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
+_CAP_B = 16  # tier-2 buffer: Q / 16 rows
+_BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
+_BRUTE_SMALL = (16, 64, 128)  # ... in the smallest of these buffers (rows) that holds them
+_BOX_SIZES = (64, 256, 512, 1 << 30)  # box tier buffers (rows; the last: the tier-2 buffer)
+_MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
+_ENTRY = 256  # greedy search without a start: the nearest of this many strided anchors
+
+
+class HopGraph(eqx.Module):
+    """The target anchors with their k-NN lists, as :func:`warm_nearest` reads them:
+    ``near (M, K)`` the first ``HOP_K`` columns and ``ids (M, k)`` the whole lists (int32), their
+    certified radii ``r_near`` / ``r_ids (M,)``, ``points (M, 3)`` (masked rows at ``+inf``, so
+    a distance to one is ``inf`` without a mask lookup), validity ``mask (M,)``."""
+
+    near: Any
+    r_near: Any
+    ids: Any
+    r_ids: Any
+    points: Any
+    mask: Any
+
+
+def _radius(last_id, last, mask, dtype):
+    # a list holding a masked anchor holds every valid one; masked anchors sort after every
+    # valid one (at distance inf), so the list's last entry tells
+    return jnp.where(mask[last_id], jnp.asarray(last, dtype), jnp.inf)
+
+
+def hop_graph(points, mask, ids, dist) -> HopGraph:
+    """:class:`HopGraph` from exact k-NN lists ``ids`` / ``dist`` ``(M, k)`` (nearest first, self
+    included, masked anchors after every valid one, as :func:`~splatreg.residuals.base.anchor_knn`
+    and :func:`~splatreg.search.index.knn_query` return them) over ``points`` with validity
+    ``mask``. Only two columns of ``dist`` are read (the radii of the two list lengths), so
+    host lists need not be moved to the device whole."""
+    kk = min(HOP_K, ids.shape[1])
+    return _hop_graph(points, mask, ids, dist[:, kk - 1], dist[:, -1])
+
+
+@jax.jit
+def _hop_graph(points, mask, ids, last_near, last) -> HopGraph:
+    mask = jnp.asarray(mask, bool)
+    ids = jnp.asarray(ids, jnp.int32)
+    kk = min(HOP_K, ids.shape[1])
+    dt = points.dtype
+    far = jnp.where(mask[:, None], points, jnp.inf)  # masked anchors: never the nearest
+    return HopGraph(ids[:, :kk], _radius(ids[:, kk - 1], last_near, mask, dt), ids,
+                    _radius(ids[:, -1], last, mask, dt), far, mask)
+
+
+def _d2(points, rows, q):
+    """Squared distance of ``q (..., 3)`` to ``points[rows]``, summed as :mod:`splatreg.search.exact`."""
+    a = points[rows]
+    return ((a[..., 0] - q[..., 0]) ** 2 + (a[..., 1] - q[..., 1]) ** 2
+            + (a[..., 2] - q[..., 2]) ** 2)
+
+
+def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
+    """Best anchor of ``lists[start]`` for each query and whether it is certified:
+    ``(idx, d2, ok)`` (with ``beyond``, also certified: "no anchor within ``beyond``")."""
+    cand = lists[start]  # (Q, K)
+    d2 = _d2(g.points, cand, q[:, None, :])  # inf at masked anchors (parked at inf)
+    j = jnp.argmin(d2, axis=1)
+    best = jnp.take_along_axis(cand, j[:, None], 1)[:, 0]
+    db2 = jnp.take_along_axis(d2, j[:, None], 1)[:, 0]
+    dc = jnp.sqrt(_d2(g.points, start, q))
+    eps = _MARGIN * jnp.finfo(q.dtype).eps
+    ok = (jnp.sqrt(db2) + dc) * (1 + eps) < radius[start]
+    if beyond is not None:  # every anchor, listed or not, is farther than `beyond`
+        ok = ok | ((jnp.sqrt(db2) > beyond * (1 + eps)) & ((dc + beyond) * (1 + eps) < radius[start]))
+    return best, db2, ok
+
+
+def _d2_all(points, q):
+    """``(Q, M)`` squared distances of queries ``q`` to every anchor of a :class:`HopGraph`
+    (``inf`` at masked ones: they are parked at ``+inf``)."""
+    return ((points[None, :, 0] - q[:, 0:1]) ** 2 + (points[None, :, 1] - q[:, 1:2]) ** 2
+            + (points[None, :, 2] - q[:, 2:3]) ** 2)
+
+
+def _brute(g: HopGraph, q):
+    """Nearest valid anchor of a few queries by comparing every anchor (same distance
+    expression; ties: the lowest row). A row minimum, then the first row attaining it: two
+    vectorised reductions (much faster on CPU than ``argmin``'s index-carrying one)."""
+    p = g.points
+    d2 = _d2_all(p, q)
+    m = jnp.min(d2, axis=1, keepdims=True)
+    if p.shape[0] < (1 << 24):  # row ids exact in a float32 iota
+        iota = jnp.arange(p.shape[0], dtype=jnp.float32)
+        j = jnp.min(jnp.where(d2 == m, iota, jnp.inf), axis=1).astype(jnp.int32)
+    else:
+        j = jnp.argmin(d2, axis=1).astype(jnp.int32)
+    return jnp.minimum(j, p.shape[0] - 1), jnp.sqrt(m[:, 0])
+
+
+def _scatter(base, rows, vals, live):
+    return base.at[jnp.where(live, rows, base.shape[0])].set(vals.astype(base.dtype), mode="drop")
+
+
+def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, box=None):
+    """Exact nearest anchor of each query ``q (Q, 3)``: ``(idx int32 (Q,), dist (Q,))``.
+
+    ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
+    (:func:`hop_graph`), ``prev (Q,)`` start anchors (the previous answers; ``-1`` = none),
+    ``hops`` tier-1 hops (static). ``beyond`` (a distance, for callers that reject every pair
+    farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
+    anchor, also farther than it (certified: every anchor is), instead of its exact one; such
+    a caller may pass a ``search`` capped at ``beyond`` (:func:`splatreg.search.index.nearest`).
+    ``box(q, bound) -> (idx, dist, ok)`` (optional,
+    :func:`splatreg.search.index.nearest_within` over the same anchors): the box tier, before
+    the brute force. Pure, fixed-shape, jit-able (see the module docstring).
+    """
+    nq = q.shape[0]
+    best = jnp.maximum(prev, 0).astype(jnp.int32)
+    for _ in range(hops):
+        best, d2, ok = _hop(g, g.near, g.r_near, q, best, beyond)
+    ok = ok & (prev >= 0)
+    cap_b = max(1, nq // _CAP_B)
+
+    def tier2(_):
+        rows = jnp.nonzero(~ok, size=cap_b, fill_value=0)[0]
+        live = jnp.arange(cap_b) < jnp.sum(~ok)
+        qb, b2, e2, ok2 = q[rows], best[rows], d2[rows], ok[rows]
+        if g.ids.shape[1] > g.near.shape[1]:  # longer lists than tier 1's: a larger radius
+            for _ in range(max(1, hops - 1)):
+                b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2, beyond)
+        idx, dist = _scatter(best, rows, b2, live), jnp.sqrt(_scatter(d2, rows, e2, live))
+        bad = live & ~ok2
+        if box is not None:
+            idx, dist, bad = _box_tier(box, q, rows, jnp.sqrt(e2), idx, dist, bad)
+        return _brute_tier(g, q, rows, idx, dist, bad, search)
+
+    def searched(_):  # too many for the list / box tiers: the exact search on those rows
+        return _search_rows(search, q, ~ok, best, jnp.sqrt(d2), cap_b)
+
+    n_bad = jnp.sum(~ok)
+    branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2))
+    return lax.switch(branch, (lambda _: (best, jnp.sqrt(d2)), tier2, searched), None)
+
+
+def _search_rows(search, q, bad, idx, dist, size: int):
+    """The exact ``search`` on the ``bad`` rows of ``q`` only, ``size`` rows per call (one
+    compiled search shape, whatever the count: the tier-2 buffer's), into ``(idx, dist)``."""
+    n = jnp.sum(bad)
+    order = jnp.nonzero(bad, size=q.shape[0], fill_value=0)[0]
+    order = jnp.concatenate([order, jnp.zeros((size,), order.dtype)])
+
+    def step(i, carry):
+        rows = lax.dynamic_slice(order, (i * size,), (size,))
+        live = i * size + jnp.arange(size) < n
+        i3, d3 = search(q[rows])
+        return (_scatter(carry[0], rows, i3.astype(jnp.int32), live),
+                _scatter(carry[1], rows, d3.astype(carry[1].dtype), live))
+
+    return lax.fori_loop(0, (n + size - 1) // size, step, (idx, dist))
+
+
+def _in_buffers(bad, sizes, run, none, over):
+    """``run(sub, live)`` on the ``bad`` rows compacted into the smallest of ``sizes``
+    (ascending) that holds them (``sub`` their positions, ``live`` the filled slots; the cost
+    is the buffer's), ``none()`` when there are none, ``over()`` when no buffer holds them."""
+    n_bad = jnp.sum(bad)
+    branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
+    for i, size in reversed(list(enumerate(sizes))):
+        branch = jnp.where((n_bad > 0) & (n_bad <= size), i + 1, branch)
+
+    def fill(size):
+        return lambda _: run(jnp.nonzero(bad, size=size, fill_value=0)[0],
+                             jnp.arange(size) < n_bad)
+
+    return lax.switch(branch, [lambda _: none()] + [fill(s) for s in sizes]
+                      + [lambda _: over()], None)
+
+
+def _box_tier(box, q, rows, bound, idx, dist, bad):
+    """Tier 3: the ``bad`` rows of the tier-2 buffer (``rows`` of the queries, their best
+    distances so far ``bound``), compacted into the smallest buffer that holds them, through
+    the single-box search ``box``. Returns ``(idx, dist, bad)`` with the rows it certified
+    filled in and cleared from ``bad``."""
+    def run(sub, live):
+        i3, d3, ok3 = box(q[rows[sub]], bound[sub])
+        hit = live & ok3
+        return (_scatter(idx, rows[sub], i3, hit), _scatter(dist, rows[sub], d3, hit),
+                bad & ~_scatter(jnp.zeros_like(bad), sub, hit, hit))
+
+    sizes = sorted({min(b, bad.shape[0]) for b in _BOX_SIZES})  # the last holds every row
+    unchanged = lambda: (idx, dist, bad)  # noqa: E731
+    return _in_buffers(bad, sizes, run, unchanged, unchanged)
+
+
+def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, search):
+    """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
+    in the smallest buffer that holds them (usually only a few rows need it), else through
+    the exact ``search`` on those rows (rows of the band just beyond a cap, where no list or
+    box certifies)."""
+    def run(sub, live):
+        i3, d3 = _brute(g, q[rows[sub]])
+        return _scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live)
+
+    def searched():  # one call on the tier-2 buffer: the shape _search_rows calls with
+        i3, d3 = search(q[rows])
+        return (_scatter(idx, rows, i3.astype(jnp.int32), bad),
+                _scatter(dist, rows, d3.astype(dist.dtype), bad))
+
+    cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
+    sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
+    return _in_buffers(bad, sizes, run, lambda: (idx, dist), searched)
+
+
+def first_nearest(search, q):
+    """The exact search, in the dtype / layout :func:`warm_nearest` returns."""
+    i, d = search(q)
+    return i.astype(jnp.int32), d
+
+
+def _entry(g: HopGraph, q):
+    """A start for queries with none: the nearest valid anchor among ``_ENTRY`` strided ones."""
+    m = g.points.shape[0]
+    rows = jnp.arange(0, m, max(1, m // _ENTRY), dtype=jnp.int32)
+    return rows[jnp.argmin(_d2_all(g.points[rows], q), axis=1)]
+
+
+def greedy_nearest(g: HopGraph, q, prev=None, *, hops: int = 4):
+    """APPROXIMATE nearest anchor of each query: ``(idx int32 (Q,), dist (Q,))``.
+
+    ``hops`` greedy steps over the k-NN lists of ``g`` from ``prev`` (``None`` or ``-1``: from
+    the nearest of ``_ENTRY`` strided anchors): tier 1's hops (each moves to the nearest anchor
+    of the current one's list, which holds its centre, so the distance never grows) without the
+    certificate. No exact fallback: an answer may be a local minimum of the distance over the
+    graph (a query far off the surface, a thin part). For the coarse stage of
+    :func:`splatreg.solvers.lm.lm_solve_coarse_to_fine`, whose pose only seeds the exact
+    full-size stage. Pure, fixed-shape, jit-able.
+    """
+    if prev is None:
+        best = _entry(g, q)
+    else:  # the entry scan only when some row has no start (never inside an LM loop)
+        best = lax.cond(jnp.any(prev < 0), lambda p: jnp.where(p >= 0, p, _entry(g, q)),
+                        lambda p: p, prev.astype(jnp.int32))
+    for _ in range(max(1, hops)):
+        best, d2, _ = _hop(g, g.near, g.r_near, q, best)
+    return best.astype(jnp.int32), jnp.sqrt(d2)
