@@ -67,6 +67,12 @@ def _calls(g, g2):
         "register_batch": lambda f, **kw: f([g], [g2], **kw),
         "resolve_quality": lambda f, **kw: f(**kw),
         "assert_residual_jacobian": lambda f, **kw: f(ICP(), T, g, g2, **kw),
+        "ICP": lambda f, **kw: f(**kw),
+        "SDF": lambda f, **kw: f(**kw),
+        "Photometric": lambda f, **kw: f(**kw),
+        "refine_photometric": lambda f, **kw: f(g, g2, T, **kw),
+        "count_overlaps": lambda f, **kw: f(g.means, g.quats, g.scales, g.opacities, T, _K, 32,
+                                            32, **kw),
     }
 
 
@@ -78,9 +84,9 @@ _NON_STRING_DEFAULT = {
 }
 # not option parameters: a label / name the caller picks
 _NOT_OPTIONS = {("validate_gaussians", "name"), ("QualityConfig", "label")}
-# residual configs are validated when a solve prepares them (splatreg/residuals, not here)
-_NOT_WALKED = {"ICP", "SDF", "Prior", "Photometric", "refine_photometric", "Gaussians", "ObjectPose",
-               "RegisterResult", "QualityConfig", "validate_gaussians", "count_overlaps"}
+# data classes and their checks (no option parameters)
+_NOT_WALKED = {"Prior", "Gaussians", "ObjectPose", "RegisterResult", "QualityConfig",
+               "validate_gaussians"}
 
 
 def _option_params():

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import validate_gaussians, validate_transform
-from splatreg.core.validation import check_int
+from splatreg.core.validation import check_int, check_option
 from splatreg.render.cameras import source_cameras
 from splatreg.residuals.base import dof_of
 from splatreg.residuals.photometric import (
@@ -43,6 +43,7 @@ def validate_refine_inputs(target, source, refine_kwargs=None) -> None:
         raise ValueError(f"refine_kwargs: unknown key(s) {unknown}; valid keys are "
                          f"{', '.join(k for k in _REFINE_KEYS if k != 'transform')}")
     full = dict(_DEFAULTS, **kw)  # the documented defaults (below refine_photometric)
+    check_option(full["exposure"], "refine_kwargs['exposure']", (True, False))
     check_int(full["max_iters"], "refine_kwargs['max_iters']", 0)
     check_ladder(full["ladder"])
     check_config(**{k: full[k] for k in ("n_views", "width", "height", "radius", "radius_mult",
@@ -111,6 +112,7 @@ def refine_photometric(target, source, T, *, transform="se3", n_views=6, width=6
         raise ValueError(f"refine_kwargs: unknown key(s) {sorted(unknown)}; valid keys are "
                          f"{', '.join(_REFINE_KEYS)}")
     dof_of(transform)
+    check_option(exposure, "exposure", (True, False))
     require_colors(target, source)
     validate_gaussians(target, "target")
     validate_gaussians(source, "source")

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.validation import check_option
 from splatreg.core.types import Gaussians, validate_gaussians
 from splatreg.render.projection import project_gaussians, splat_colors
 from splatreg.render.rasterize import capacity_bucket, rasterize
@@ -106,6 +107,8 @@ def count_overlaps(means, quats, scales, opacities, T_WC, K, width, height, *, t
     the poses to come, e.g. ``capacity_bucket(2 * count_overlaps(...))``). For ``(B, 4, 4)``
     poses, the largest count over the cameras. Arguments as for :func:`render`; eager only.
     """
+    check_option(log_scales, "log_scales", (True, False))
+    check_option(opacity_is_logit, "opacity_is_logit", (True, False))
     means = jnp.asarray(means)
     dtype = means.dtype if jnp.issubdtype(means.dtype, jnp.floating) else jnp.float32
     n = _check_geometry(means, quats, scales, opacities, T_WC, K)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
+from splatreg.core.validation import check_option
 from splatreg.residuals.base import (
     Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, plane_jacobian, opt_float,
     opt_int, point_jacobian, source_sample, warm_match,
@@ -83,6 +84,7 @@ class ICP(SearchResidual):
 
     def __init__(self, point_to_plane=False, weight=1.0, robust=None, *,
                  max_correspondence_distance=None, trim=None, n_points=None, knn=None):
+        check_option(point_to_plane, "ICP.point_to_plane", (True, False))
         self.point_to_plane = bool(point_to_plane)
         self.weight = weight
         self.robust = robust

@@ -53,7 +53,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.core.types import Gaussians
-from splatreg.core.validation import check_int
+from splatreg.core.validation import check_int, check_option
 from splatreg.render.cameras import camera_ring, pinhole_intrinsics, source_cameras
 from splatreg.residuals.base import PreparedResidual, RobustKernel, Rows, dof_of
 from splatreg.residuals.image_ops import dssim_map, fit_exposure, gaussian_blur
@@ -154,6 +154,7 @@ class Photometric(PreparedResidual):
     def __init__(self, n_views=6, width=64, height=64, radius=None, radius_mult=2.5,
                  fov_deg=60.0, dssim_weight=0.2, exposure=True, jac_mode="fwd", sh_degree=None,
                  render_fn=None, capacity=None, charbonnier=0.01, weight=1.0):
+        check_option(exposure, "exposure", (True, False))
         check_config(n_views=n_views, width=width, height=height, radius=radius,
                       radius_mult=radius_mult, fov_deg=fov_deg, dssim_weight=dssim_weight,
                       jac_mode=jac_mode, sh_degree=sh_degree, render_fn=render_fn)

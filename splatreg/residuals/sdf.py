@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
+from splatreg.core.validation import check_option
 from splatreg.core.types import Gaussians
 from splatreg.geometry.gaussian_sdf import finalize_field, trunc_block, sdf_field, sdf_field_trunc
 from splatreg.geometry.gaussian_sdf import field_inputs as _sdf_inputs
@@ -116,6 +117,7 @@ class SDF(SearchResidual):
         self.n_points = opt_int(n_points, "SDF", "n_points", 1)
         self.robust = robust
         self.trunc_sigmas = opt_float(trunc_sigmas, "SDF", "trunc_sigmas")
+        check_option(use_opacity, "SDF.use_opacity", (True, False))
         self.use_opacity = bool(use_opacity)
         self.knn = opt_int(knn, "SDF", "knn", 3)
         if neighbours not in _NEIGHBOURS:
