@@ -349,3 +349,22 @@ def test_base_is_abstract_and_requirements_are_checked(pair):
     with pytest.raises(ValueError, match="jacobian"):
         WrongShape(p=p, y=y).linearize(T_SE, prepare_state(
             WrongShape(p=p, y=y), None, None, quality=Q, transform="se3"), "se3")
+
+
+def test_an_explicit_residual_list_is_honoured_unchanged():
+    """quality fills only the default set's n_points: an explicit ICP() / SDF() with
+    n_points=None reads every source row, whatever the preset."""
+    from splatreg.api import default_residuals
+    from splatreg.quality import resolve_quality
+    from splatreg.solvers import prepare_objective
+
+    target = synthetic.asymmetric_object(600, seed=0, dtype=np.float32)
+    source = synthetic.asymmetric_object(6000, seed=1, dtype=np.float32)
+    q = resolve_quality("low", target_anchors=600, source_anchors=6000)
+    assert q.n_points is not None and q.n_points < 6000
+    obj, _ = prepare_objective([ICP(), SDF(trunc_sigmas=3.0)], target, source, quality=q)
+    assert [int(st.source_points.shape[0]) for st in obj.states] == [6000, 6000]
+    dflt, _ = prepare_objective(default_residuals(target, q), target, source, quality=q)
+    assert [int(st.source_points.shape[0]) for st in dflt.states] == [q.n_points] * 2
+    capped, _ = prepare_objective([ICP(n_points=1000)], target, source, quality=q)
+    assert int(capped.states[0].source_points.shape[0]) == 1000

@@ -148,9 +148,12 @@ def test_tracker_with_torch_frames(pair):
     tracker = Tracker(target, [ICP(weight=1.0)], max_iters=ITERS)
     res = tracker.track(source)
     _assert_pose_close(res.T, T_gt)
+    assert isinstance(tracker.pose, torch.Tensor)  # the kept pose, in the caller's framework
+    torch.testing.assert_close(tracker.pose, res.T)
     res2 = tracker.track(source)  # warm-started from the first pose
     _assert_pose_close(res2.T, T_gt)
     assert isinstance(res2.info["cost_history"], torch.Tensor)
+    assert (tracker.pose[:3, :3] @ torch.eye(3, dtype=tracker.pose.dtype)).shape == (3, 3)
 
 
 # --------------------------------------------------------------------------- object pose

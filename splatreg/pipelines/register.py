@@ -394,16 +394,23 @@ class Tracker:
         self._pose = None
 
     def track(self, source_or_frame):
-        """Estimate the pose of a new source (Gaussians or Frame), warm-started."""
+        """Estimate the pose of a new source (Gaussians or Frame), warm-started. The result and
+        :attr:`pose` are in the caller's framework (torch tensors for a torch source)."""
         start = self._pose if self._pose is not None else self._init
         if self._prepared is None:
             self._prepared = self._tstate.prepare(self.residuals, self.quality)
-        res = _register(self.target, source_or_frame, residuals=self.residuals, init=start,
-                        transform=self.transform, max_iters=self.max_iters, quality=self.quality,
-                        tstate=self._tstate, prepared=self._prepared,
-                        warm=self._pose is not None)
-        self._pose = np.asarray(res.T)
+        res = _track_frame(self, source_or_frame, start)
+        self._pose = res.T
         return res
+
+
+@torch_compat
+def _track_frame(tracker: Tracker, source, start):
+    """One :meth:`Tracker.track` solve from ``start`` (torch in, torch out)."""
+    return _register(tracker.target, source, residuals=tracker.residuals, init=start,
+                     transform=tracker.transform, max_iters=tracker.max_iters,
+                     quality=tracker.quality, tstate=tracker._tstate,
+                     prepared=tracker._prepared, warm=tracker._pose is not None)
 
 
 @torch_compat
@@ -430,7 +437,7 @@ def track(target, source, init, *, residuals=None, transform="se3", max_iters=4,
 def _torch_methods():
     from splatreg.core.torch_compat import torch_compat_methods
 
-    torch_compat_methods(Tracker, ["__init__", "track", "reset"])
+    torch_compat_methods(Tracker, ["__init__", "reset"])
 
 
 _torch_methods()
