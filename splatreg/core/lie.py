@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
+    "host_scale", "host_project_to_so3",
     "hat", "vee", "so3_exp", "so3_log", "so3_left_jacobian",
     "quat_to_rotmat", "rotmat_to_quat", "quat_multiply", "quat_normalize",
     "se3_exp", "se3_log", "sim3_exp", "sim3_log",
@@ -301,3 +303,19 @@ def adjoint(T, transform: str = "se3"):
 def retract(T, delta):
     """Right-perturbation update ``T @ Exp(delta)`` (6-vector SE(3) or 7-vector Sim(3))."""
     return jnp.asarray(T) @ exp(delta)
+
+
+# --------------------------------------------------------------------------- host (NumPy float64)
+
+
+def host_scale(T) -> float:
+    """:func:`scale_of` of one host ``(4, 4)`` (or ``(3, 3)``) matrix in float64 NumPy (no
+    device round trip, no float32 narrowing)."""
+    M = np.asarray(T, np.float64)[:3, :3]
+    return float(np.cbrt(np.linalg.det(M)))
+
+
+def host_project_to_so3(M) -> np.ndarray:
+    """:func:`project_to_so3` of one host ``(3, 3)`` matrix in float64 NumPy."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, np.float64))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt

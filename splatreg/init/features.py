@@ -63,6 +63,7 @@ from typing import Protocol
 import jax
 import numpy as np
 
+from splatreg.core import lie
 from splatreg.init.keypoints import (
     _FPFH_MAX_NN, _FPFH_RADIUS, FeaturesUnavailable, _as_points, _prepare,
     voxel_downsample,  # noqa: F401  (re-exported)
@@ -175,7 +176,7 @@ def feature_align(target, source, *, transform: str = "se3", mode: str = "fast",
     else:
         T, info = _features(ks, kt, v, fr, _key(seed), args, opts)
     info["feature"].update(voxel=v * fr.Lt, scale_prior=fr.Lt / fr.Ls)
-    info.update(mode=mode, scale=float(np.cbrt(np.linalg.det(T[:3, :3]))),
+    info.update(mode=mode, scale=lie.host_scale(T),
                 time_s=time.perf_counter() - t0)
     return T, info
 
@@ -321,7 +322,7 @@ def robust_feature_align(target, source, *, transform: str = "se3", seed: int = 
     seeds, stats = _robust_seeds(o3d, prep, seed, with_scale, opts)
     T, info = _from_seeds(seeds, ks, kt, v, fr, opts, with_scale, "robust")
     info["feature"] = dict(stats, **info["feature"], voxel=v * fr.Lt, scale_prior=fr.Lt / fr.Ls)
-    info.update(scale=float(np.cbrt(np.linalg.det(T[:3, :3]))), time_s=time.perf_counter() - t0)
+    info.update(scale=lie.host_scale(T), time_s=time.perf_counter() - t0)
     return T, info
 
 
@@ -391,5 +392,5 @@ def learned_feature_align(target, source, *, transform: str = "se3", seed=0,
             T = np.eye(4)
             info = dict(path="identity", ambiguous=True, confidence=0.0, feature={})
         info["learned_note"] = note
-    info.update(scale=float(np.cbrt(np.linalg.det(T[:3, :3]))), time_s=time.perf_counter() - t0)
+    info.update(scale=lie.host_scale(T), time_s=time.perf_counter() - t0)
     return T, info

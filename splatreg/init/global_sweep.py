@@ -480,7 +480,7 @@ def _diagnostics(out: dict, hyps: np.ndarray, unit: float, ambiguity_ratio: floa
         rotation_gap_deg=gap if has_runner else float("nan"),
         ambiguous=bool(has_runner and runner <= ambiguity_ratio * score),
         confidence=float(np.clip(1.0 - score / runner, 0.0, 1.0)) if has_runner else 1.0,
-        scale=float(np.cbrt(np.linalg.det(hyps[b, :3, :3]))),
+        scale=lie.host_scale(hyps[b]),
         hypotheses=hyps, hypothesis_scores=np.asarray(out["score"], np.float64) * unit,
     )
 

@@ -287,9 +287,8 @@ def _from_seeds(seeds, ks, kt, v, fr, opts, with_scale: bool, name: str):
 
 def _poses_from_matrix(T: np.ndarray) -> _HostPoses:
     """One ``[[s R, t], [0, 1]]`` (normalised frames) as a batch of one pose."""
-    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    U, _, Vt = np.linalg.svd(T[:3, :3] / s)
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    s = lie.host_scale(T)
+    R = lie.host_project_to_so3(T[:3, :3] / s)
     return _HostPoses(R[None], T[None, :3, 3].copy(), np.array([s]))
 
 

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from splatreg.core import lie
 from splatreg.core.types import Frame, Gaussians, validate_gaussians, validate_points
 from splatreg.core.types import validate_transform
 from splatreg.core.validation import INIT_MODES, check_option, points_as_gaussians
@@ -187,7 +188,7 @@ def _candidates(T, obs, model_p, n_random: int):
     observed part's and the posed model's principal axes, and super-Fibonacci rotations."""
     from splatreg.init.global_sweep import super_fibonacci_quaternions
 
-    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    s = lie.host_scale(T)
     R, t = T[:3, :3] / s, T[:3, 3]
     posed = s * model_p @ R.T + t
     q = np.asarray(super_fibonacci_quaternions(int(n_random), jnp.float32), np.float64)

@@ -14,6 +14,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core import lie
 from splatreg.core import conditioning as cond
 from splatreg.residuals.rescale import rescale_residual
 from splatreg.core.types import Frame, Gaussians, RegisterResult, concat_gaussians, validate_gaussians
@@ -277,7 +278,7 @@ def _refine(res, target, source, transform, q, refine_kwargs):
     T, rinfo = refine_photometric(target, source, res.T, transform=transform, **kw)
     T = np.asarray(T, np.float64)
     info = dict(res.info, refine=rinfo)
-    s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
+    s = lie.host_scale(T) if transform == "sim3" else 1.0
     return RegisterResult(T=exact_similarity(T, s), scale=s, converged=res.converged, info=info)
 
 

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from splatreg.core import lie
 from splatreg.core import conditioning as cond
 from splatreg.core.types import Gaussians, RegisterResult, validate_transform
 
@@ -97,7 +98,7 @@ def package(Tn, info, norm, transform, q, extra):
     """The :class:`RegisterResult` of a normalised-frame pose ``Tn`` and its ``info`` (+ the
     init's ``extra``), mapped once to the caller's frames and units by ``norm``."""
     T = norm.from_normalized(Tn)
-    s = float(np.cbrt(np.linalg.det(T[:3, :3]))) if transform == "sim3" else 1.0
+    s = lie.host_scale(T) if transform == "sim3" else 1.0
     T = exact_similarity(T, s)
     info = norm.caller_info(dict(info, **extra))
     info["quality"] = q.label
@@ -110,7 +111,6 @@ def exact_similarity(T, s: float):
     """Re-project the linear part onto ``s * SO(3)`` (removes float32 solve round-off, so the
     result is an exact rotation / similarity in float64)."""
     T = np.array(T, np.float64)
-    U, _, Vt = np.linalg.svd(T[:3, :3] / s)
-    T[:3, :3] = s * (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt)
+    T[:3, :3] = s * lie.host_project_to_so3(T[:3, :3] / s)
     T[3] = [0.0, 0.0, 0.0, 1.0]
     return T

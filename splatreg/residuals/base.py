@@ -353,8 +353,9 @@ class SearchResidual(PreparedResidual):
         """This term's neighbourhood: its ``knn``, else the quality's."""
         return self.knn or quality.knn
 
+    @abc.abstractmethod
     def _eval(self, T, state, dof: int, match=None):
-        raise NotImplementedError
+        """``(Rows, J)`` at ``T`` (``J`` ``None`` for ``dof`` 0), from ``match`` when given."""
 
     def rows(self, T, state) -> Rows:
         return self._eval(T, state, 0)[0]

@@ -477,7 +477,7 @@ def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings:
         "stop_reason": reason,
         "rmse": _headline(records, "rmse"),
         "overlap": _headline(records, "overlap"),
-        "scale": float(np.cbrt(np.linalg.det(T[:3, :3]))),
+        "scale": lie.host_scale(T),
         "information": np.asarray(res.information),
         "covariance": np.asarray(res.covariance) if bool(res.covariance_ok) else None,
         "residuals": records,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from splatreg.core import lie
 from splatreg.core.types import Gaussians, validate_gaussians, validate_transform
 from splatreg.synthetic.primitives import _rng, _streams, _unit, rotation_matrix
 from splatreg.synthetic.shapes import (
@@ -49,7 +50,7 @@ def transform_gaussians(g: Gaussians, T) -> Gaussians:
     """
     g = validate_gaussians(g)
     T = _np(validate_transform(T))
-    s = np.cbrt(np.linalg.det(T[:3, :3]))
+    s = lie.host_scale(T)
     if not s > 0:
         raise ValueError(f"T: rotation block has non-positive determinant ({s**3:.3g})")
     R = T[:3, :3] / s
@@ -192,7 +193,7 @@ def _resolve_T(rotation_deg, translation, scale, transform, rng_axis, rng_t, dia
     if r.shape == (4, 4):
         if translation is not None or float(scale) != 1.0:
             raise ValueError("rotation_deg: a 4x4 transform already fixes translation and scale")
-        s = np.cbrt(np.linalg.det(r[:3, :3]))
+        s = lie.host_scale(r)
         if transform == "se3" and not abs(s - 1.0) < 1e-6:
             raise ValueError(f"rotation_deg: the 4x4 has scale {s:.6g}; use transform='sim3'")
         if not s > 0 or not np.allclose(r[3], [0, 0, 0, 1]):
@@ -288,7 +289,7 @@ def pose_error(T_est, T_gt) -> dict:
     """
     A, B = _np(validate_transform(np.asarray(T_est), "T_est")), _np(validate_transform(
         np.asarray(T_gt), "T_gt"))
-    sa, sb = np.cbrt(np.linalg.det(A[:3, :3])), np.cbrt(np.linalg.det(B[:3, :3]))
+    sa, sb = lie.host_scale(A), lie.host_scale(B)
     dR = (A[:3, :3] / sa) @ (B[:3, :3] / sb).T
     sin = 0.5 * np.linalg.norm([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
     return {"rot_deg": float(np.degrees(np.arctan2(sin, (np.trace(dR) - 1.0) / 2.0))),
