@@ -327,7 +327,9 @@ def test_register_and_merge_forward_the_stage(monkeypatch, bottle_pair):
         calls.append(kw)
         return np.asarray(T, np.float64), {"stub": True}
 
-    monkeypatch.setattr(ph, "refine_photometric", stub)
+    import splatreg.pipelines.photometric_refine as stage
+
+    monkeypatch.setattr(stage, "refine_photometric", stub)  # register imports it at call time
     res = splatreg.register(target, source, refine="photometric",
                             refine_kwargs={"n_views": 3, "max_iters": 5})
     assert res.info["refine"] == {"stub": True}

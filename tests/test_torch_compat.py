@@ -454,15 +454,20 @@ def test_documented_module_paths_are_the_torch_compatible_functions(path):
 
 
 def test_documented_classes_wrap_their_array_methods():
+    from splatreg.pipelines import register as reg
     from splatreg.pipelines.register import Tracker
     from splatreg.pipelines.object_pose import ObjectPoseEstimator
     from splatreg.search.index import SpatialIndex
 
     for cls, names in ((SpatialIndex, ["__init__", "knn", "knn_batch", "radius", "radius_batch",
                                        "region"]),
-                       (ObjectPoseEstimator, ["__init__"]), (Tracker, ["__init__", "track"])):
+                       (ObjectPoseEstimator, ["__init__"]), (Tracker, ["__init__"])):
         for n in names:
             assert getattr(getattr(cls, n), "__splatreg_torch_compat__", False), (cls, n)
+    # Tracker.track keeps its pose in the caller's framework, so it runs each solve through the
+    # wrapped module function (torch in, torch out) rather than being wrapped itself
+    assert getattr(reg._track_frame, "__splatreg_torch_compat__", False)
+    assert "_track_frame(self" in inspect.getsource(Tracker.track)
 
 
 def test_functional_stays_pure_jax():

@@ -98,7 +98,7 @@ def add_warmup(sub) -> None:
 
 
 def _size(text: str) -> int:
-    from splatreg.cli import _positive_int
+    from splatreg.cli.app import _positive_int
 
     return _positive_int(text)
 
