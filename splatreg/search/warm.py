@@ -180,14 +180,18 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
         bad = live & ~ok2
         if box is not None:
             idx, dist, bad = _box_tier(box, q, rows, jnp.sqrt(e2), idx, dist, bad)
-        return _brute_tier(g, q, rows, idx, dist, bad, search)
-
-    def searched(_):  # too many for the list / box tiers: the exact search on those rows
-        return _search_rows(search, q, ~ok, best, jnp.sqrt(d2), cap_b)
+        idx, dist, bad = _brute_tier(g, q, rows, idx, dist, bad)
+        return idx, dist, _scatter(jnp.zeros((nq,), bool), rows, bad, bad)
 
     n_bad = jnp.sum(~ok)
     branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2))
-    return lax.switch(branch, (lambda _: (best, jnp.sqrt(d2)), tier2, searched), None)
+    # branch 2, too many rows for the list / box tiers: every uncertified row is searched
+    idx, dist, left = lax.switch(branch, (lambda _: (best, jnp.sqrt(d2), ok & ~ok),
+                                          tier2, lambda _: (best, jnp.sqrt(d2), ~ok)), None)
+    # the exact search on what no tier certified, at one call site (one copy of the search in
+    # the compiled program, Q / 16 rows per call)
+    return lax.cond(jnp.any(left), lambda: _search_rows(search, q, left, idx, dist, cap_b),
+                    lambda: (idx, dist))
 
 
 def _search_rows(search, q, bad, idx, dist, size: int):
@@ -240,23 +244,21 @@ def _box_tier(box, q, rows, bound, idx, dist, bad):
     return _in_buffers(bad, sizes, run, unchanged, unchanged)
 
 
-def _brute_tier(g: HopGraph, q, rows, idx, dist, bad, search):
+def _brute_tier(g: HopGraph, q, rows, idx, dist, bad):
     """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
-    in the smallest buffer that holds them (usually only a few rows need it), else through
-    the exact ``search`` on those rows (rows of the band just beyond a cap, where no list or
-    box certifies)."""
+    in the smallest buffer that holds them (usually only a few rows need it). Returns
+    ``(idx, dist, bad)``: ``bad`` cleared where it ran, unchanged when no buffer holds the rows
+    (rows of the band just beyond a cap, where no list or box certifies: they go on to the
+    exact search)."""
     def run(sub, live):
         i3, d3 = _brute(g, q[rows[sub]])
-        return _scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live)
-
-    def searched():  # one call on the tier-2 buffer: the shape _search_rows calls with
-        i3, d3 = search(q[rows])
-        return (_scatter(idx, rows, i3.astype(jnp.int32), bad),
-                _scatter(dist, rows, d3.astype(dist.dtype), bad))
+        return (_scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live),
+                jnp.zeros_like(bad))
 
     cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
     sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
-    return _in_buffers(bad, sizes, run, lambda: (idx, dist), searched)
+    unchanged = lambda: (idx, dist, bad)  # noqa: E731
+    return _in_buffers(bad, sizes, run, unchanged, unchanged)
 
 
 def first_nearest(search, q):
