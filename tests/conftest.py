@@ -29,8 +29,10 @@ if _JAX_CACHE != "off":
 
 # The suite compiles several hundred XLA programs in one process. A full run once died with a
 # segfault inside an XLA compile (not reproducible on the module alone); give the main thread's
-# stack room to grow (LLVM recurses deeply on large programs) and drop every module's compiled
-# programs when it finishes.
+# stack room to grow (LLVM recurses deeply on large programs). Compiled programs stay in memory
+# across modules (a later module reuses them without tracing again) until the worker holds
+# _CLEAR_ABOVE bytes; then they are dropped (a run that kept every program segfaulted in an XLA
+# compile at 6 GiB). Each module's data is collected when it finishes.
 _soft, _hard = resource.getrlimit(resource.RLIMIT_STACK)
 _want = 512 << 20
 if _soft != resource.RLIM_INFINITY and _soft < _want:
@@ -39,10 +41,20 @@ if _soft != resource.RLIM_INFINITY and _soft < _want:
 
 
 @pytest.fixture(autouse=True, scope="module")
-def _fresh_compile_caches():
+def _collect_module_data():
     yield
-    jax.clear_caches()
     gc.collect()
+    if _rss_bytes() > _CLEAR_ABOVE:
+        jax.clear_caches()
+        gc.collect()
+
+
+_CLEAR_ABOVE = 2 << 30
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:  # pages: size resident shared ...
+        return int(f.read().split()[1]) * resource.getpagesize()
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SPLATS = {

@@ -122,6 +122,7 @@ def test_batch_matches_loop_over_register(pairs):
         assert set(t_.info) >= {"cost", "n_iters", "rmse", "converged", "stop_reason", "quality"}
 
 
+@pytest.mark.slow  # a second batch program; the default batch path is gated against the loop
 def test_batch_host_prepared_path_and_per_pair_prior(pairs):
     """Point-to-plane normals are estimated on the host: objectives are prepared pair by pair,
     then solved by the mapped LM (TiledICP keeps the normals). A Prior's reference pose is
@@ -155,14 +156,9 @@ def test_batch_default_residuals_match_register():
         np.testing.assert_allclose(r.T, loop.T, atol=1e-5)
 
 
-def test_register_batch_fn_inside_jit_equals_per_pair_solve(pairs):
+def _per_pair_solves(tp, sp):
     import equinox as eqx
 
-    targets, sources, _ = pairs
-    tp = jnp.stack([t.means[:N] for t in targets])
-    sp = jnp.stack([s.means[:N] for s in sources])
-    out = jax.jit(lambda a, b: F.register_batch(a, b, max_iters=20, search="index"))(tp, sp)
-    tiled = jax.jit(lambda a, b: F.register_batch(a, b, max_iters=20))(tp, sp)
     q = QualityConfig()
 
     @eqx.filter_jit
@@ -170,11 +166,28 @@ def test_register_batch_fn_inside_jit_equals_per_pair_solve(pairs):
         o = prepare_objective([ICP()], t, s, quality=q)[0]
         return lm_solve(o, jnp.eye(4, dtype=t.dtype), lm_params(t.dtype), max_iters=20)
 
-    for i in range(len(targets)):
-        ref = single(tp[i], sp[i])
+    return [single(tp[i], sp[i]) for i in range(tp.shape[0])]
+
+
+def _stacked(pairs):
+    targets, sources, _ = pairs
+    return (jnp.stack([t.means[:N] for t in targets]), jnp.stack([s.means[:N] for s in sources]))
+
+
+def test_register_batch_fn_inside_jit_equals_per_pair_solve(pairs):
+    tp, sp = _stacked(pairs)
+    tiled = jax.jit(lambda a, b: F.register_batch(a, b, max_iters=20))(tp, sp)
+    for i, ref in enumerate(_per_pair_solves(tp, sp)):
+        np.testing.assert_allclose(tiled.T[i], ref.T, atol=1e-5)
+
+
+@pytest.mark.slow  # a third program; the default (tiled) search is checked above
+def test_register_batch_fn_index_search_is_the_per_pair_solve_exactly(pairs):
+    tp, sp = _stacked(pairs)
+    out = jax.jit(lambda a, b: F.register_batch(a, b, max_iters=20, search="index"))(tp, sp)
+    for i, ref in enumerate(_per_pair_solves(tp, sp)):
         np.testing.assert_allclose(out.T[i], ref.T, atol=1e-12)
         assert int(out.n_iters[i]) == int(ref.n_iters)
-        np.testing.assert_allclose(tiled.T[i], ref.T, atol=1e-5)
 
 
 @pytest.mark.slow
@@ -312,6 +325,7 @@ _SHARD_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a subprocess with two host devices compiling its own programs
 def test_sharding_two_host_devices_matches_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))

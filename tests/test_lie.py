@@ -91,14 +91,16 @@ def test_jacobians_fwd_rev_fd(group, near, rng):
         x0 = _tangent(rng, dof)
     p = jnp.asarray(rng.normal(size=(5, 3)))
     f = lambda xi: lie.act(exp(xi), p).ravel()  # noqa: E731
-    jf, jr = jax.jacfwd(f)(x0), jax.jacrev(f)(x0)
+    # each derivative as one compiled program (eager dispatch compiles every primitive apart)
+    jf, jr = jax.jit(jax.jacfwd(f))(x0), jax.jit(jax.jacrev(f))(x0)
     eps = 1e-6
-    fd = np.stack([(f(x0 + eps * e) - f(x0 - eps * e)) / (2 * eps) for e in np.eye(dof)], -1)
+    fj = jax.jit(f)
+    fd = np.stack([(fj(x0 + eps * e) - fj(x0 - eps * e)) / (2 * eps) for e in np.eye(dof)], -1)
     np.testing.assert_allclose(jf, jr, atol=1e-10)
     np.testing.assert_allclose(jf, fd, atol=1e-6)
     # log is differentiable too (away from the cut at exactly pi)
     T0 = exp(x0)
-    g = jax.jacfwd(lambda d: log(lie.retract(T0, d)))(jnp.zeros(dof))
+    g = jax.jit(jax.jacfwd(lambda d: log(lie.retract(T0, d))))(jnp.zeros(dof))
     assert np.all(np.isfinite(g))
 
 
@@ -106,12 +108,12 @@ def test_jacobians_fwd_rev_fd(group, near, rng):
 def test_gradients_finite_at_zero_and_pi_float32(theta):
     w = jnp.asarray([0.0, 0.0, theta], jnp.float32)
     for fn in (lambda w: lie.so3_log(lie.so3_exp(w)).sum(), lambda w: lie.so3_exp(w).sum()):
-        g = jax.grad(fn)(w)
+        g = jax.jit(jax.grad(fn))(w)
         assert g.dtype == jnp.float32 and np.all(np.isfinite(g))
     xi = jnp.zeros(6, jnp.float32).at[5].set(theta)
-    assert np.all(np.isfinite(jax.jacfwd(lambda x: lie.se3_log(lie.se3_exp(x)))(xi)))
+    assert np.all(np.isfinite(jax.jit(jax.jacfwd(lambda x: lie.se3_log(lie.se3_exp(x))))(xi)))
     x7 = jnp.zeros(7, jnp.float32).at[5].set(theta)
-    assert np.all(np.isfinite(jax.jacfwd(lambda x: lie.sim3_log(lie.sim3_exp(x)))(x7)))
+    assert np.all(np.isfinite(jax.jit(jax.jacfwd(lambda x: lie.sim3_log(lie.sim3_exp(x))))(x7)))
 
 
 @pytest.mark.parametrize("group", ["se3", "sim3"])

@@ -21,6 +21,7 @@ def _text(nb):
     return "".join(out)
 
 
+@pytest.mark.slow  # a subprocess running the whole notebook
 def test_quickstart_notebook_executes_and_registers():
     require_data(SPLATS["fruit"])
     nbformat = pytest.importorskip("nbformat")

@@ -87,6 +87,7 @@ def test_large_offsets_and_units():
     assert e["rot_deg"] < 1.0 and dev.max() < 0.005 * 1000 * _diag(target), (e, dev.max())
 
 
+@pytest.mark.slow  # own program; units are gated in test_conditioning, the kernel rescale in the next test
 def test_fixed_robust_scale_is_in_world_units():
     # the same problem in metres and in millimetres, with the fixed kernel scale scaled along:
     # the shell's power-of-two normalisation must rescale the kernel, so the poses agree
@@ -241,7 +242,8 @@ def test_gtsam_not_implemented_and_bad_inputs():
         register(target, source.replace(means=np.full((len(source), 3), np.nan, np.float32)))
 
 
-@pytest.mark.parametrize("backend", ["optimistix", "jaxopt"])
+@pytest.mark.parametrize("backend", [  # both through one adapter: the second only in the slow run
+    "optimistix", pytest.param("jaxopt", marks=pytest.mark.slow)])
 def test_backends_match_builtin(backend):
     target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=10.0, seed=10)
     res = [ICP(point_to_plane=True)]
@@ -354,6 +356,7 @@ def test_string_init_prepares_the_target_ahead_without_changing_the_result(monke
     assert first == [1]
 
 
+@pytest.mark.slow  # a schedule choice; recovery from feature seeds is gated in test_align_features
 def test_feature_seeds_skip_the_coarse_stage_and_fallbacks_keep_it(monkeypatch):
     """After a feature seed (within a fraction of a keypoint voxel) the solve runs at full
     size from the start; a seed from a fallback (features unavailable -> "global") keeps the
