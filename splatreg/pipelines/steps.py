@@ -19,12 +19,14 @@ from splatreg.core import lie
 from splatreg.core import conditioning as cond
 from splatreg.core.types import Gaussians, RegisterResult, validate_transform
 
+from splatreg.core.validation import INIT_MODES
+
 __all__ = ["INITS", "check_choice", "initial_pose", "string_init", "feature_init", "package",
            "exact_similarity"]
 
 log = logging.getLogger("splatreg")
 
-INITS = ("fast", "global", "features", "robust", "learned")
+INITS = INIT_MODES  # the string inits, as validated at entry (core.validation)
 # init="fast": keypoint ICP steps polishing the RANSAC seed before the LM, only for sources of
 # more rows than this (an LM iteration costs in proportion to the source rows, a keypoint step
 # does not; the README's feature-init results measure both sides)
