@@ -40,6 +40,19 @@ if _soft != resource.RLIM_INFINITY and _soft < _want:
                        (_want if _hard == resource.RLIM_INFINITY else min(_want, _hard), _hard))
 
 
+# pytest-xdist runs each file on one worker (--dist loadfile in pyproject.toml), so a file's
+# programs compile once, not once per worker at the same time. Files are handed out in
+# collection order; the heaviest go first so that no long file starts last.
+_HEAVY_FIRST = ("test_register.py", "test_warm_nn.py", "test_batch.py", "test_align_features.py",
+                "test_photometric.py", "test_residuals.py", "test_solvers.py",
+                "test_spatial_index.py", "test_diffreg.py", "test_conditioning.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).name, len(rank)))
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _collect_module_data():
     yield
