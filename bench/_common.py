@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import os
+from collections import defaultdict
 import platform
 import time
 from pathlib import Path
@@ -155,3 +156,24 @@ def markdown(rows, cols) -> str:
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     out += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
     return "\n".join(out)
+
+
+_PHASES = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+           "/jax/core/compile/backend_compile_duration": "compile_s"}
+
+
+def phase_seconds(events) -> dict:
+    """Per-program seconds of tracing, lowering and XLA compile (or cache load), heaviest
+    first, and the phase totals, from ``(event, fun_name, seconds)`` triples recorded by a
+    ``jax.monitoring`` duration listener."""
+    per = defaultdict(lambda: {"trace_s": 0.0, "lower_s": 0.0, "compile_s": 0.0, "n": 0})
+    for event, name, d in events:
+        if event in _PHASES:
+            key = (name or "?").removeprefix("jit(").removesuffix(")")
+            per[key][_PHASES[event]] += d
+            per[key]["n"] += _PHASES[event] == "compile_s"
+    phases = ("trace_s", "lower_s", "compile_s")
+    totals = {p: sum(v[p] for v in per.values()) for p in phases}
+    top = sorted(per.items(), key=lambda kv: -sum(kv[1][p] for p in phases))
+    return {"programs": sum(v["n"] for v in per.values()), **totals, "per_program": dict(top)}

@@ -38,10 +38,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections import defaultdict
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import _common as C  # noqa: E402
+
 OUT = HERE / "results" / "cli_bench.json"
 CASES = ("Open3D script", "splatreg align, empty cache", "splatreg align, warm cache")
 #: JAX / splatreg cache settings a caller may have exported; the bench sets its own
@@ -132,28 +134,9 @@ def profile_align(argv) -> dict:
     with _CacheLog() as log:
         rc = main(argv)
     t2 = time.perf_counter()
-    return {"rc": rc, "import_s": t1 - t0, "main_s": t2 - t1, **_programs(events),
+    return {"rc": rc, "import_s": t1 - t0, "main_s": t2 - t1, **C.phase_seconds(events),
             "cache_hits": len(log.hits), "cache_writes": len(log.writes),
             "not_cached": sorted(log.small, key=lambda x: -x[1])}
-
-
-_PHASES = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
-           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
-           "/jax/core/compile/backend_compile_duration": "compile_s"}
-
-
-def _programs(events) -> dict:
-    """Per-program phase seconds (heaviest first) and the phase totals."""
-    per = defaultdict(lambda: {"trace_s": 0.0, "lower_s": 0.0, "compile_s": 0.0, "n": 0})
-    for event, name, d in events:
-        if event in _PHASES:
-            key = (name or "?").removeprefix("jit(").removesuffix(")")
-            per[key][_PHASES[event]] += d
-            per[key]["n"] += _PHASES[event] == "compile_s"
-    phases = ("trace_s", "lower_s", "compile_s")
-    totals = {p: sum(v[p] for v in per.values()) for p in phases}
-    top = sorted(per.items(), key=lambda kv: -sum(kv[1][p] for p in phases))
-    return {"programs": sum(v["n"] for v in per.values()), **totals, "per_program": dict(top)}
 
 
 # --------------------------------------------------------------------------- fresh processes
