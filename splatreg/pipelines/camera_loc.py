@@ -80,7 +80,7 @@ def localize_camera(splat, frame, init_T_WC, *, iters=150, lr=0.01, refold_every
             SH-shaped colours, which :func:`splatreg.io.load_ply` returns); RGB ``(N, 3)``
             colours are used directly.
         coarse_kwargs: keywords for :func:`coarse_localize_camera` when ``init_T_WC="coarse"``.
-        grad_mode: ``"rev"`` (default, ``jax.value_and_grad``: ~4x faster per step than
+        grad_mode: ``"rev"`` (default, ``jax.value_and_grad``: cheaper per step than
             ``"fwd"`` on CPU) or ``"fwd"`` (linearise the render once and push the 6 tangent
             basis vectors through it: no reverse pass to store).
         capacity: overlap capacity for the renderer (``None``: 2x the overlaps counted at the

@@ -76,7 +76,7 @@ _keys_only = jax.jit(_grid.grid_keys, static_argnames=("n_sb",))
 
 def _build(points, valid, cell, n_sb: int, spacing=None):
     """``(spacing, cell, grid arrays)``. Concrete points: the two sorts run on the host
-    (:func:`splatreg.search.grid.host_sort_perm`, the same permutations, ~3x faster than XLA's sort
+    (:func:`splatreg.search.grid.host_sort_perm`, the same permutations, cheaper than XLA's sort
     on CPU) between two compiled halves; traced points (an index built inside ``jit``): one
     traced program. A given ``spacing`` (concrete, with a concrete ``cell``) skips the
     estimate."""
