@@ -41,8 +41,6 @@ SOLVE = "_run_compiled"  # the LM program's name in the events
 
 def _register_once(case: str):
     """Build the case's pairs and return a thunk running its ``register`` calls."""
-    import numpy as np
-
     import splatreg
     import splatreg.synthetic as syn
     from splatreg.residuals import ICP
@@ -61,7 +59,6 @@ def _register_once(case: str):
           "p2plane capped": {"residuals": [ICP(point_to_plane=True,
                                                 max_correspondence_distance=0.02)]}}
     opts = kw[case.rsplit(" ", 1)[0]]
-    np.asarray(t.means)  # built before the clock
     return lambda: [splatreg.register(t, s, **opts)]
 
 

@@ -186,7 +186,7 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     n_bad = jnp.sum(~ok)
     branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= cap_b, 1, 2))
     # branch 2, too many rows for the list / box tiers: every uncertified row is searched
-    idx, dist, left = lax.switch(branch, (lambda _: (best, jnp.sqrt(d2), ok & ~ok),
+    idx, dist, left = lax.switch(branch, (lambda _: (best, jnp.sqrt(d2), jnp.zeros_like(ok)),
                                           tier2, lambda _: (best, jnp.sqrt(d2), ~ok)), None)
     # the exact search on what no tier certified, at one call site (one copy of the search in
     # the compiled program, Q / 16 rows per call)
