@@ -5,7 +5,7 @@ Three parts, every peer in the same run, from the same starts:
 1. **Speed targets** (``--n`` Gaussians, 20k; ``--quick`` 5k): the asymmetric object pair of
    ``bench/solve_bench.py`` (independent surface samplings, 0.1 % noise, 10 deg about a random
    axis plus ~2 % of the diagonal of translation), SE(3). ``register`` with
-   ``[ICP(point_to_plane=True)]`` and with the default residuals (ICP + SDF); Open3D
+   ``[ICP(point_to_plane=True)]`` and with the default residuals; Open3D
    point-to-plane ICP with its normal estimation inside the timing (k = 30, the reference
    row, and k = 16, the neighbourhood of splatreg's full-quality normals) and, separately,
    with the (k = 30) normals precomputed; Open3D point-to-point ICP; small_gicp GICP. ``register``
@@ -24,10 +24,13 @@ Three parts, every peer in the same run, from the same starts:
    translation < 0.5 % of the bbox diagonal, scale < 1 % (the issue's accuracy gate). Per
    (size, transform, method): the first call (``first_s``, compile included for ``register``)
    and the median warm time over the cells.
-3. **Stanford bunny scans** (``bun000/bun045``, ``bun000/bun315``, ``bun045/bun090``; every 4th
-   vertex), ground truth from ``bun.conf``, started 15 deg and 1 cm off the truth: ``register``
-   with point-to-plane and point-to-point ICP (max correspondence distance 1 cm, the partial-
-   overlap setting), the peers with the same cap. Success: < 1 deg and < 2 mm.
+3. **Real scans with partial overlap** (the Stanford bunny, every 4th vertex, ground truth from
+   ``bun.conf``): the eight pairs of ``BUNNY_PAIRS`` (overlaps 46-92 %), each from
+   ``--real-seeds`` starts 5-15 deg / 5-10 mm off (the test gate's). ``register`` with the
+   defaults (no distance passed) and with point-to-plane ICP capped at 1 cm; Open3D
+   point-to-plane with the 1 cm cap and without one; small_gicp GICP with the cap. Success:
+   < 1 deg and < 2 mm; "wrong, unflagged" counts failures reported as converged (the peers
+   report nothing, so every peer failure counts). splatreg's time is its second call.
 
 Peers use every core (Open3D's OpenMP default, small_gicp ``num_threads = cpu_count``); splatreg
 runs on XLA's CPU thread pool. The machine's load is printed: on a shared machine compare
@@ -54,8 +57,10 @@ import _common as C  # noqa: E402
 ROTATIONS = (5.0, 30.0, 90.0, 120.0)
 SIM3_SCALES = (0.8, 1.0, 1.3)
 SPEED_TRANSLATION = (0.03, -0.02, 0.015)  # as bench/solve_bench.py
-BUNNY_PAIRS = (("bun000.ply", "bun045.ply"), ("bun000.ply", "bun315.ply"),
-               ("bun045.ply", "bun090.ply"))
+# every bun.conf pair within a nominal 45 deg turn, and the ear / chin views overlapping them
+BUNNY_PAIRS = tuple((a + ".ply", b + ".ply") for a, b in (
+    ("bun000", "bun045"), ("bun045", "bun090"), ("bun270", "bun315"), ("bun315", "bun000"),
+    ("bun180", "ear_back"), ("bun090", "ear_back"), ("bun315", "chin"), ("bun000", "chin")))
 PEERS = ("open3d ICP p2p", "open3d ICP p2plane", "small_gicp GICP")
 
 
@@ -105,7 +110,7 @@ def speed(n: int, repeats: int) -> list[dict]:
         return run
 
     cases = [("splatreg register ICP p2plane", ours(dict(residuals=[ICP(point_to_plane=True)]))),
-             ("splatreg register default (ICP + SDF)", ours({})),
+             ("splatreg register default (truncated ICP p2plane)", ours({})),
              ("open3d ICP p2plane (normals inside)", peer(lambda: C.o3d_icp(
                  tgt, src, T0, plane=True, max_dist=big))),
              ("open3d ICP p2plane (normals inside, k = 16)", peer(lambda: C.o3d_icp(
@@ -210,40 +215,80 @@ def grid_summary(rows) -> list[dict]:
     return out
 
 
-# --------------------------------------------------------------------------- 3. bunny
+# --------------------------------------------------------------------------- 3. real scans
 
 
-def bunny(pairs) -> list[dict]:
+def _bunny_start(T_gt, seed):
+    """As the test gate: ``T_gt`` perturbed 5-15 deg about a random axis and 5-10 mm."""
     from scipy.spatial.transform import Rotation
 
+    rng = np.random.default_rng(seed)
+    ax, d = rng.normal(size=3), rng.normal(size=3)
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(rng.uniform(5, 15)) * ax
+                                         / np.linalg.norm(ax)).as_matrix()
+    delta[:3, 3] = rng.uniform(0.005, 0.01) * d / np.linalg.norm(d)
+    return delta @ T_gt
+
+
+def _real_methods():
     from splatreg.residuals import ICP
 
-    delta = np.eye(4)
-    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(15.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
-    delta[:3, 3] = [0.01, 0.0, 0.0]
+    return {"splatreg register default": {},
+            "splatreg register ICP p2plane, 1 cm cap": dict(
+                residuals=[ICP(point_to_plane=True, max_correspondence_distance=0.01)])}
+
+
+_REAL_PEERS = {"open3d ICP p2plane, 1 cm cap": ("open3d ICP p2plane", 0.01),
+               "open3d ICP p2plane, no cap": ("open3d ICP p2plane", 1e3),
+               "small_gicp GICP, 1 cm cap": ("small_gicp GICP", 0.01)}
+
+
+def real_scans(pairs, seeds: int) -> list[dict]:
+    """Every pair of ``pairs`` from ``seeds`` starts: error, success (< 1 deg, < 2 mm), whether
+    a splatreg result said converged, and the warm time (splatreg: the second call)."""
     rows = []
-    for a, b in pairs:
+    for k, (a, b) in enumerate(pairs):
         if not (C.BUNNY / a).exists():
-            print(f"  skipping bunny ({C.BUNNY / a} missing)")
+            print(f"  skipping the real scans ({C.BUNNY / a} missing)")
             return rows
         target, source, T_gt = C.bunny_pair(a, b)
-        T0 = delta @ T_gt
         tgt, src = np.asarray(target.means), np.asarray(source.means)
-        for name, plane in (("splatreg register ICP p2plane", True),
-                            ("splatreg register ICP p2p", False)):
-            kw = dict(init=T0, residuals=[ICP(point_to_plane=plane,
-                                              max_correspondence_distance=0.01)])
-            _, first = _register(target, source, **kw)
-            res, t = _register(target, source, **kw)
-            err = C.errors(res.T, T_gt)
-            rows.append({"pair": f"{a[:-4]}/{b[:-4]}", "method": name, "time_s": t,
-                         "first_s": first, **err, "success": C.success(err, 0, trans_abs=2e-3)})
-        for name in PEERS:
-            T, t = _peer(name, tgt, src, T0, 0.01)
-            err = C.errors(T, T_gt)
-            rows.append({"pair": f"{a[:-4]}/{b[:-4]}", "method": name, "time_s": t, **err,
-                         "success": C.success(err, 0, trans_abs=2e-3)})
+        for seed in range(seeds):
+            T0 = _bunny_start(T_gt, 10 * k + seed)
+            base = {"pair": f"{a[:-4]}/{b[:-4]}", "seed": seed,
+                    "start_deg": C.errors(T0, T_gt)["rot_err_deg"]}
+            for name, kw in _real_methods().items():
+                _, first = _register(target, source, init=T0, **kw)
+                res, t = _register(target, source, init=T0, **kw)
+                err = C.errors(res.T, T_gt)
+                rows.append({**base, "method": name, "time_s": t, "first_s": first, **err,
+                             "converged": res.converged,
+                             "overlap": res.info.get("overlap_estimate"),
+                             "success": C.success(err, 0, trans_abs=2e-3)})
+            for name, (peer, cap) in _REAL_PEERS.items():
+                T, t = _peer(peer, tgt, src, T0, cap)
+                err = C.errors(T, T_gt)
+                rows.append({**base, "method": name, "time_s": t, **err, "converged": True,
+                             "success": C.success(err, 0, trans_abs=2e-3)})
+        print(f"  {a[:-4]}/{b[:-4]}: " + ", ".join(
+            f"{r['method']}={'ok' if r['success'] else 'FAIL'}" for r in rows[-5:]), flush=True)
     return rows
+
+
+def real_summary(rows) -> list[dict]:
+    out = []
+    for method in dict.fromkeys(r["method"] for r in rows):
+        sel = [r for r in rows if r["method"] == method]
+        out.append({
+            "method": method, "within 1°/2 mm": f"{sum(r['success'] for r in sel)}/{len(sel)}",
+            "wrong, unflagged": sum(not r["success"] and r["converged"] for r in sel),
+            "flagged": sum(not r["converged"] for r in sel),
+            "median rot err °": statistics.median(r["rot_err_deg"] for r in sel),
+            "median trans err mm": 1e3 * statistics.median(r["trans_err"] for r in sel),
+            "worst rot err °": max(r["rot_err_deg"] for r in sel),
+            "median warm s": statistics.median(r["time_s"] for r in sel)})
+    return out
 
 
 # --------------------------------------------------------------------------- main
@@ -252,12 +297,13 @@ def bunny(pairs) -> list[dict]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
-                    help="5k speed pair, 5k grid, 1 seed, 2 bunny pairs, 2 repeats")
+                    help="5k speed pair, 5k grid, 1 seed, 2 real-scan pairs, 2 repeats")
     ap.add_argument("--n", type=int, default=None, help="speed-target size (20000)")
     ap.add_argument("--sizes", type=int, nargs="*", default=None)
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--skip", nargs="*", default=(), choices=("speed", "grid", "bunny"))
+    ap.add_argument("--skip", nargs="*", default=(), choices=("speed", "grid", "real"))
+    ap.add_argument("--real-seeds", type=int, default=3, help="starts per real-scan pair")
     ap.add_argument("--out", default=None, help="JSON path (bench/results/register_bench.json)")
     ap.add_argument("--update", action="store_true",
                     help="keep the parts of an existing JSON at the output path that are skipped")
@@ -296,12 +342,14 @@ def main(argv=None):
         print(f"\n## Known-transform grid: successes per rotation, {a.seeds} seed(s) "
               "(Sim(3): 3 scales per rotation)\n")
         print(C.markdown(out["grid_summary"], list(out["grid_summary"][0])))
-    if "bunny" not in a.skip:
-        out["bunny"] = bunny(BUNNY_PAIRS[:2] if a.quick else BUNNY_PAIRS)
-        print("\n## Stanford bunny: 15 deg + 1 cm start, 1 cm correspondence cap\n")
-        print(C.markdown(out["bunny"], ["pair", "method", "success", "rot_err_deg", "trans_err",
-                                        "time_s", "first_s"]))
-        save("bunny")
+    if "real" not in a.skip:
+        print("\nreal scans:")
+        out["real"] = real_scans(BUNNY_PAIRS[:2] if a.quick else BUNNY_PAIRS, a.real_seeds)
+        out["real_summary"] = real_summary(out["real"])
+        print(f"\n## Real scans (Stanford bunny, {len(BUNNY_PAIRS)} partial-overlap pairs x "
+              f"{a.real_seeds} starts 5-15 deg / 5-10 mm off)\n")
+        print(C.markdown(out["real_summary"], list(out["real_summary"][0])))
+        save("real")
     path.write_text(json.dumps(out, indent=1, default=float))
     print(f"\nwrote {path}")
 

@@ -84,6 +84,21 @@ def require_data(path: Path) -> Path:
     return path
 
 
+def bunny_vertices(name: str):
+    """``(N, 3)`` float32 vertices of a Stanford range scan (ASCII PLY, ``name`` with or without
+    ``.ply``; the range grid is not read)."""
+    import numpy as np
+
+    path = require_data(BUNNY / (name if name.endswith(".ply") else name + ".ply"))
+    with open(path, "rb") as f:
+        n = None
+        while (line := f.readline().strip()) != b"end_header":
+            if line.startswith(b"element vertex"):
+                n = int(line.split()[2])
+        rows = b"".join(f.readline() for _ in range(n))
+    return np.fromstring(rows, dtype=np.float64, sep=" ").reshape(n, 3).astype(np.float32)
+
+
 @pytest.fixture
 def rng():
     import numpy as np

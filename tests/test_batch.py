@@ -152,7 +152,7 @@ def test_batch_default_residuals_match_register():
     out = register_batch(targets, sources, max_iters=10)
     for r, t, s in zip(out, targets, sources):
         loop = splatreg.register(t, s, max_iters=10)
-        assert [x["type"] for x in r.info["residuals"]] == ["ICP", "SDF"]
+        assert [x["type"] for x in r.info["residuals"]] == ["ICP"]
         np.testing.assert_allclose(r.T, loop.T, atol=1e-5)
 
 

@@ -9,7 +9,7 @@ import pytest
 from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
 
-from conftest import BUNNY, require_data
+from conftest import BUNNY, bunny_vertices, require_data
 from splatreg.solvers import pose_graph as pg
 from splatreg.pipelines.bundle import (BundleResult, auto_pairs, bundle_register, chain_poses,
                              pairwise_consistency)
@@ -401,19 +401,21 @@ def test_bad_inputs_raise_naming_the_problem():
 def _read_bunny(name, n_pts):
     """Vertices of a Stanford range scan (ASCII PLY; range_grid ignored), voxel-thinned to
     2 mm and strided to exactly ``n_pts`` points, as tiny isotropic Gaussians."""
-    path = require_data(BUNNY / f"{name}.ply")
-    with open(path, "rb") as f:
-        n = None
-        while (line := f.readline().decode("ascii").strip()) != "end_header":
-            if line.startswith("element vertex"):
-                n = int(line.split()[2])
-        p = np.loadtxt(f, max_rows=n, usecols=(0, 1, 2))
+    p = bunny_vertices(name).astype(np.float64)
     _, first = np.unique(np.floor(p / 0.002).astype(np.int64), axis=0, return_index=True)
     p = p[np.sort(first)]
     p = p[np.linspace(0, len(p) - 1, n_pts).astype(int)].astype(np.float32)
     m = len(p)
     return Gaussians(jnp.asarray(p), jnp.tile(jnp.asarray([1.0, 0, 0, 0], jnp.float32), (m, 1)),
                      jnp.full((m, 3), 1e-3, jnp.float32), jnp.zeros(m, jnp.float32))
+
+
+def _bunny_scan(name):
+    """Every 4th vertex of a scan as tiny isotropic Gaussians (as the register gates load them)."""
+    p = bunny_vertices(name)[::4]
+    m = len(p)
+    return Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (m, 1)),
+                     np.full((m, 3), 5e-4, np.float32), np.zeros(m, np.float32))
 
 
 def _bun_conf():
@@ -453,6 +455,25 @@ def _errors(P, GT):
 
     e = [pose_error(P[k], GT[k]) for k in range(1, len(GT))]
     return np.array([x["rot_deg"] for x in e]), np.array([x["trans"] for x in e])
+
+
+def test_bunny_ten_scans_overlap_graph_with_default_edges_beats_its_chain():
+    """pairs="overlap" with the default register (no distance passed) from starts 5 deg / 5 mm
+    off: median pose error below 0.3 deg, better than the chain of the same edges, every
+    edge's overlap and weight reported."""
+    conf = _bun_conf()
+    names = list(conf)
+    GT = np.stack([conf[n] for n in names])
+    splats = [_bunny_scan(n) for n in names]
+    poses, info = bundle_register(splats, pairs="overlap", init=_perturbed(GT), return_info=True)
+    rot, tr = _errors(np.stack(poses), GT)
+    crot, ctr = _errors(info.chain_poses, GT)
+    assert np.median(rot) < 0.3 and np.median(tr) < 1e-3, (rot, tr)
+    assert np.median(rot) < np.median(crot) and np.median(tr) < np.median(ctr), (rot, crot)
+    assert len(info.edges) > len(names)  # more than a ring
+    assert info.edge_overlap.shape == info.edge_weight.shape == (len(info.edges),)
+    assert np.all((info.edge_overlap > 0.3) & (info.edge_overlap <= 1))
+    np.testing.assert_allclose(info.edge_weight, info.edge_overlap)  # all converged
 
 
 @pytest.mark.slow

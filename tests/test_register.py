@@ -4,7 +4,6 @@ import contextlib
 import jax
 import numpy as np
 import pytest
-from plyfile import PlyData
 from scipy.spatial.transform import Rotation
 
 import splatreg
@@ -13,7 +12,7 @@ from splatreg.pipelines.register import Tracker, merge, register, track
 from splatreg.core.types import Gaussians
 from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior
 
-from conftest import BUNNY, require_data
+from conftest import BUNNY, bunny_vertices, require_data
 
 N = 4000
 
@@ -61,9 +60,11 @@ def test_se3_result_is_rigid_and_info_complete():
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
     assert res.scale == 1.0 and res.converged
     for key in ("cost", "cost_history", "n_iters", "rmse", "overlap", "timings", "residuals",
-                "stop_reason", "quality", "covariance", "information"):
+                "stop_reason", "quality", "covariance", "information", "overlap_estimate",
+                "correspondence_distance", "start_cost", "worse_than_start"):
         assert key in res.info, key
-    assert res.info["quality"] == "full" and len(res.info["residuals"]) == 2
+    assert res.info["quality"] == "full" and len(res.info["residuals"]) == 1
+    assert not res.info["worse_than_start"] and 0.9 < res.info["overlap_estimate"] <= 1
     assert res.info["rmse"] < 0.01 * _diag(target)
 
 
@@ -127,18 +128,57 @@ def test_explicit_residuals_and_init_matrix():
     assert pri.info["n_iters"] <= 5
 
 
-@pytest.mark.parametrize("pair", [("bun000.ply", "bun045.ply"), ("bun000.ply", "bun315.ply")])
-def test_real_bunny_scans_from_15deg_1cm(pair):
-    require_data(BUNNY / pair[0])
-    poses = _bunny_poses()
-    tgt, src = (_bunny_gaussians(p) for p in pair)
-    T_gt = np.linalg.inv(poses[pair[0]]) @ poses[pair[1]]
+# Every scan pair of bun.conf within a nominal 45 deg turn, plus the ear / chin views that
+# overlap them by half or more (at most 61 deg apart): overlaps 0.46-0.92 within 2 mm.
+BUNNY_PAIRS = [("bun000", "bun045"), ("bun045", "bun090"), ("bun270", "bun315"),
+               ("bun315", "bun000"), ("bun180", "ear_back"), ("bun090", "ear_back"),
+               ("bun315", "chin"), ("bun000", "chin")]
+
+
+def _bunny_start(T_gt, seed):
+    """``T_gt`` perturbed by 5-15 deg about a random axis and 5-10 mm in a random direction."""
+    rng = np.random.default_rng(seed)
+    ax, d = rng.normal(size=3), rng.normal(size=3)
     delta = np.eye(4)
-    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(15.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
-    delta[:3, 3] = [0.01, 0.0, 0.0]
-    res = register(tgt, src, init=delta @ T_gt, residuals=[ICP(point_to_plane=True, max_correspondence_distance=0.01)])
-    e = syn.pose_error(np.asarray(res.T), T_gt)
-    assert e["rot_deg"] < 1.0 and e["trans"] < 0.002, e
+    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(rng.uniform(5, 15)) * ax
+                                         / np.linalg.norm(ax)).as_matrix()
+    delta[:3, 3] = rng.uniform(0.005, 0.01) * d / np.linalg.norm(d)
+    return delta @ T_gt
+
+
+def test_real_bunny_scans_with_the_defaults_land_within_1deg_2mm_or_are_flagged():
+    """The default register on partial real scans, no distance passed: every pair above from
+    three starts each lands within 1 deg / 2 mm or says converged=False; at most one start in
+    20 is flagged, and none is wrong and unflagged."""
+    require_data(BUNNY / "bun.conf")
+    poses = _bunny_poses()
+    outcome = []
+    for k, (a, b) in enumerate(BUNNY_PAIRS):
+        tgt, src = _bunny_gaussians(a + ".ply"), _bunny_gaussians(b + ".ply")
+        T_gt = np.linalg.inv(poses[a + ".ply"]) @ poses[b + ".ply"]
+        for seed in range(3):
+            res = register(tgt, src, init=_bunny_start(T_gt, 10 * k + seed))
+            e = syn.pose_error(np.asarray(res.T), T_gt)
+            ok = e["rot_deg"] < 1.0 and e["trans"] < 0.002
+            outcome.append((a, b, seed, round(e["rot_deg"], 3), ok, res.converged))
+            assert 0.3 < res.info["overlap_estimate"] < 1.0, (a, b, res.info["overlap_estimate"])
+    wrong = [o for o in outcome if not o[4] and o[5]]
+    flagged = [o for o in outcome if not o[5]]
+    assert not wrong and len(flagged) <= len(outcome) // 20, (wrong, flagged)
+
+
+def test_bun045_bun090_with_the_defaults_from_15deg_1cm():
+    require_data(BUNNY / "bun045.ply")
+    poses = _bunny_poses()
+    tgt, src = _bunny_gaussians("bun045.ply"), _bunny_gaussians("bun090.ply")
+    T_gt = np.linalg.inv(poses["bun045.ply"]) @ poses["bun090.ply"]
+    for axis in ([0.6, 0.8, 0.0], [0.0, 0.6, -0.8]):
+        delta = np.eye(4)
+        delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(15.0) * np.array(axis)).as_matrix()
+        delta[:3, 3] = [0.01, 0.0, 0.0]
+        res = register(tgt, src, init=delta @ T_gt)
+        e = syn.pose_error(np.asarray(res.T), T_gt)
+        assert res.converged and e["rot_deg"] < 1.0 and e["trans"] < 0.002, e
 
 
 def _bunny_poses():
@@ -161,8 +201,7 @@ _BUNNY_CACHE = {}
 
 def _bunny_gaussians(name, stride=4):
     if name not in _BUNNY_CACHE:
-        v = PlyData.read(str(BUNNY / name))["vertex"]
-        p = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float32)[::stride]
+        p = bunny_vertices(name)[::stride]
         n = len(p)
         _BUNNY_CACHE[name] = Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
                                        np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))

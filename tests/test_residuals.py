@@ -9,7 +9,7 @@ import pytest
 from splatreg import synthetic
 from splatreg.core import lie
 from splatreg.quality import QualityConfig
-from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior, Residual
+from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior, Residual, Truncated
 from splatreg.residuals.base import (
     rows_jit, map_rows, plane_jacobian, point_jacobian, prepare_state, resolve_robust,
     sample_rows,
@@ -306,6 +306,48 @@ def test_robust_kernels_values_and_resolution():
         Huber(-1.0)
 
 
+def test_truncated_kernel_cuts_by_the_gate_and_resolves():
+    e = jnp.asarray([0.0, 0.5, 2.0, 10.0])
+    gate = jnp.asarray([0.1, 3.0, 2.0, 0.2])  # correspondence distances (point-to-plane rows)
+    t = Truncated(1.0)
+    np.testing.assert_allclose(t.rho(e, 1.0), [0, 0.125, 0.5, 0.5])
+    np.testing.assert_allclose(t.row_cost(e, gate, 1.0), [0, 0.5, 0.5, 50.0])
+    np.testing.assert_allclose(t.row_weight(e, gate, 1.0), [1, 0, 0, 1])
+    np.testing.assert_allclose(Huber(1.0).row_cost(e, gate, 1.0), Huber(1.0).rho(e, 1.0))
+    assert isinstance(resolve_robust("truncated"), Truncated)
+    assert resolve_robust("truncated").scale is None
+    assert resolve_robust(("truncated", 2.0)).scale == 2.0
+    with pytest.raises(ValueError, match="truncated"):
+        resolve_robust("trimmed")
+
+
+def _tricp_brute(d, lo):
+    """The trimmed-ICP choice by enumeration: the k-th smallest distance minimising
+    mean(d_(1..k)^2) / (k / n)^3 over k >= lo n."""
+    d = np.sort(d)
+    n = len(d)
+    best = min((np.mean(d[:k] ** 2) / (k / n) ** 3, k) for k in range(1, n + 1) if k / n >= lo)
+    return d[best[1] - 1], best[1] / n
+
+
+def test_truncated_adaptive_scale_is_the_trimmed_icp_overlap(rng):
+    inl = np.abs(rng.normal(0, 0.01, 600))
+    far = rng.uniform(0.5, 2.0, 400)  # rows the other cloud never saw
+    d = rng.permutation(np.concatenate([inl, far]))
+    mask = np.ones(len(d), bool)
+    mask[:50] = False  # masked rows are not counted
+    s = float(Truncated().adaptive_scale(jnp.asarray(d), jnp.asarray(d), jnp.asarray(mask)))
+    s_ref, kept = _tricp_brute(d[mask], 0.2)
+    np.testing.assert_allclose(s, s_ref, rtol=1e-6)
+    assert 0.01 < s < 0.5 and 0.45 < kept <= 0.64, (s, kept)  # ~1.6 sigma of the inliers
+    one = np.abs(rng.normal(0, 1.0, 1000))  # one distribution: (nearly) all of it is kept
+    s1 = float(Truncated().adaptive_scale(jnp.asarray(one), jnp.asarray(one), jnp.ones(1000, bool)))
+    assert np.mean(one <= s1) > 0.8
+    s2 = float(Truncated(min_overlap=0.9).adaptive_scale(jnp.asarray(d), jnp.asarray(d),
+                                                          jnp.asarray(mask)))
+    assert np.mean(d[mask] <= s2) >= 0.9
+
+
 # --------------------------------------------------------------------------- config errors
 
 
@@ -365,6 +407,6 @@ def test_an_explicit_residual_list_is_honoured_unchanged():
     obj, _ = prepare_objective([ICP(), SDF(trunc_sigmas=3.0)], target, source, quality=q)
     assert [int(st.source_points.shape[0]) for st in obj.states] == [6000, 6000]
     dflt, _ = prepare_objective(default_residuals(target, q), target, source, quality=q)
-    assert [int(st.source_points.shape[0]) for st in dflt.states] == [q.n_points] * 2
+    assert [int(st.source_points.shape[0]) for st in dflt.states] == [q.n_points]
     capped, _ = prepare_objective([ICP(n_points=1000)], target, source, quality=q)
     assert int(capped.states[0].source_points.shape[0]) == 1000

@@ -284,3 +284,23 @@ def test_bad_inputs_raise_before_solving():
         args.update(kw)
         with pytest.raises(ValueError, match=match):
             run_lm(args.pop("residuals"), args.pop("target"), args.pop("source"), **args)
+
+
+def test_a_solve_that_ends_above_its_start_is_flagged_not_converged():
+    """``start_cost`` is the start pose's cost under the final robust scales; a final cost
+    above it (an adaptive scale that drifted) makes the solve not converged."""
+    from splatreg.residuals import Truncated
+    from splatreg.solvers.lm import lm_info, worse_than_start
+
+    target, source, T_gt = synthetic.make_pair("asymmetric", 800, rotation_deg=8.0, seed=3)
+    objective, _ = prepare_objective([ICP(point_to_plane=True, robust=Truncated())], target,
+                                     source)
+    res = lm_solve(objective, jnp.eye(4, dtype=jnp.float32))
+    kw = dict(quality_label="full", timings={}, backend="builtin")
+    info = lm_info(res, objective, **kw)
+    assert np.isfinite(info["start_cost"]) and info["start_cost"] > 10 * info["cost"]
+    assert info["converged"] and not info["worse_than_start"]
+    info = lm_info(res._replace(start_cost=0.5 * res.cost), objective, **kw)
+    assert info["worse_than_start"] and not info["converged"]
+    assert worse_than_start(1.02, 1.0) and not worse_than_start(1.005, 1.0)
+    assert not worse_than_start(1.0, float("nan"))

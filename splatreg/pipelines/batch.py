@@ -46,7 +46,7 @@ from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.solvers import lm as _lm
 from splatreg.solvers.base import Objective, prepare_objective, prepared_dtype
 from splatreg.solvers.lm import LMParams, LMResult, check_max_iters, lm_info, lm_params, lm_solve
-from splatreg.pipelines.steps import check_choice, initial_pose, package
+from splatreg.pipelines.steps import COLD_LAMBDA, check_choice, initial_pose, package
 
 __all__ = ["register_batch", "register_batch_fn", "lm_solve_batch", "stack_objectives",
            "unstack", "shard_batch", "pairs_mesh"]
@@ -433,7 +433,8 @@ def register_batch(targets, sources, *, residuals=None, init=None, transform="se
     data = (res_dyn, _as_jax(tg), _as_jax(sg), jnp.asarray(tm), jnp.asarray(sm),
             jnp.asarray(T0s))
     t1 = time.perf_counter()
-    out, path = _solve_batch(res_static, q, transform, iters, lm_params(dtype), data,
+    out, path = _solve_batch(res_static, q, transform, iters,
+                             lm_params(dtype, lambda_init=COLD_LAMBDA), data,
                              pairs_mesh(devs))
     out = jax.device_get(out)
     t2 = time.perf_counter()

@@ -21,13 +21,18 @@ lives here; the maths lives in :mod:`splatreg.solvers.pose_graph`.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import Gaussians, concat_gaussians, validate_gaussians, validate_transform
+from splatreg.pipelines.bundle_graph import (
+    _check_connected, _check_edges, _padded_graph, _solve_dtype, auto_pairs, chain_poses, joins,
+    spanning_tree,
+)
+from splatreg.pipelines.overlap_pairs import edge_confidence, overlap_edges
 from splatreg.solvers import pose_graph as pg
 from splatreg.core.validation import INIT_MODES, check_option
 from splatreg.core.torch_compat import torch_compat
@@ -57,7 +62,11 @@ class BundleResult:
         n_iters, converged, cost: Gauss-Newton iterations, whether ``||delta||`` fell below
             ``convergence_tol``, and ``0.5 sum w ||e||^2`` at the optimum.
         edge_info: per-edge diagnostics of the pairwise registrations (``rmse``,
-            ``converged``, ...; empty dicts for measurements passed in).
+            ``converged``, ``overlap_estimate``, ...; empty dicts for measurements passed in).
+        edge_overlap: ``(E,)`` the overlap each edge's registration estimated (1 when unknown).
+        edge_weight: ``(E,)`` each edge's confidence in the joint solve, multiplying its IRLS
+            weight: 1 for ``"auto"`` / listed pairs, the edge's overlap for ``"overlap"``
+            (a tenth of it when its registration did not converge).
         timings: ``pairwise_s``, ``solve_s`` (includes compilation the first time a graph
             bucket is seen), ``total_s``.
 
@@ -83,110 +92,8 @@ class BundleResult:
     cost: float
     edge_info: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
-
-
-# --------------------------------------------------------------------------- graph helpers
-
-
-def auto_pairs(n: int) -> list:
-    """The ``"auto"`` graph: chain ``(0,1), ..., (n-2, n-1)`` plus loop closure ``(n-1, 0)``
-    (no closure for ``n <= 2``, where it would repeat the only edge)."""
-    edges = [(k, k + 1) for k in range(n - 1)]
-    return edges + [(n - 1, 0)] if n > 2 else edges
-
-
-def _check_edges(edges, n: int) -> list:
-    out, seen = [], set()
-    for k, e in enumerate(edges):
-        try:
-            i, j = (int(v) for v in e)
-            if (i, j) != tuple(e):
-                raise TypeError
-        except (TypeError, ValueError):
-            raise ValueError(f"pairs[{k}]: expected an (i, j) pair of ints, got {e!r}") from None
-        if not (0 <= i < n and 0 <= j < n):
-            raise ValueError(f"pairs[{k}]: ({i}, {j}) out of range for {n} splats")
-        if i == j:
-            raise ValueError(f"pairs[{k}]: self-edge ({i}, {j}); an edge joins two splats")
-        if (i, j) in seen:
-            raise ValueError(f"pairs[{k}]: duplicate edge ({i}, {j})")
-        seen.add((i, j))
-        out.append((i, j))
-    return out
-
-
-def _check_connected(edges, n: int, ref: int) -> None:
-    adj = {k: set() for k in range(n)}
-    for i, j in edges:
-        adj[i].add(j)
-        adj[j].add(i)
-    seen, todo = {ref}, [ref]
-    while todo:
-        for m in adj[todo.pop()] - seen:
-            seen.add(m)
-            todo.append(m)
-    if len(seen) != n:
-        missing = sorted(set(range(n)) - seen)
-        raise ValueError(f"pairs: the graph does not connect splat(s) {missing} to the "
-                         f"reference {ref}; their poses would be undetermined")
-
-
-def spanning_tree(n: int, edges, ref: int = 0) -> list:
-    """The edges the sequential chain uses, as ``[(k, i, j), ...]`` in composition order.
-
-    Edges are visited in list order, repeatedly; an edge with exactly one posed end poses the
-    other. For the ``"auto"`` graph this is the chain ``0 -> 1 -> ... -> N-1`` (the
-    loop-closure edge is left out).
-    """
-    posed, used, changed = {ref}, [], True
-    while changed:
-        changed = False
-        for k, (i, j) in enumerate(edges):
-            if (i in posed) != (j in posed):
-                posed |= {i, j}
-                used.append((k, i, j))
-                changed = True
-    return used
-
-
-@torch_compat
-def chain_poses(n: int, edges, rel, ref: int = 0) -> np.ndarray:
-    """Sequential poses: compose measurements outward from ``ref`` along :func:`spanning_tree`
-    (``T_j = T_i T_ij`` forwards, ``T_i = T_j T_ij^-1`` backwards). ``rel`` is ``(E, 4, 4)`` in
-    edge order. Unreached nodes keep NaN poses. Returns ``(N, 4, 4)`` float64.
-    """
-    rel = np.asarray(rel, np.float64)
-    poses = np.full((n, 4, 4), np.nan)
-    poses[ref] = np.eye(4)
-    posed = {ref}
-    for k, i, j in spanning_tree(n, edges, ref):
-        if i in posed:
-            poses[j] = poses[i] @ rel[k]
-        else:
-            poses[i] = poses[j] @ np.linalg.inv(rel[k])
-        posed |= {i, j}
-    return poses
-
-
-def _bucket(n: int, lo: int) -> int:
-    return max(lo, 1 << (max(n, 1) - 1).bit_length())
-
-
-def _solve_dtype():
-    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-
-
-def _padded_graph(n: int, edges, rel):
-    """Graph arrays padded to shape buckets (``N`` -> pow2 >= 8, ``E`` -> pow2 >= 8): padding
-    poses are isolated identities, padding edges masked ``(0, 0)`` identities."""
-    nb, eb = _bucket(n, 8), _bucket(len(edges), 8)
-    ei, ej = np.zeros(eb, np.int32), np.zeros(eb, np.int32)
-    ei[: len(edges)] = [e[0] for e in edges]
-    ej[: len(edges)] = [e[1] for e in edges]
-    R = np.tile(np.eye(4), (eb, 1, 1))
-    R[: len(edges)] = rel
-    mask = np.arange(eb) < len(edges)
-    return nb, ei, ej, R, mask
+    edge_overlap: np.ndarray | None = None
+    edge_weight: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- consistency
@@ -303,8 +210,8 @@ def _measure_edges(splats, edges, init_of, transform, register_kwargs):
     for i, j in edges:
         r = register(splats[i], splats[j], init=init_of(i, j), transform=transform, **kw)
         rel.append(np.asarray(r.T, np.float64))
-        info = {k: r.info[k] for k in ("rmse", "converged", "n_iters", "ambiguous", "confidence")
-                if k in r.info}
+        info = {k: r.info[k] for k in ("rmse", "converged", "n_iters", "ambiguous", "confidence",
+                                       "overlap", "overlap_estimate") if k in r.info}
         info["register_s"] = r.info.get("timings", {}).get("register_s")
         infos.append(info)
     return np.stack(rel), infos
@@ -318,9 +225,11 @@ def _measured_pairs(pairs, n):
 
 
 def _joint_solve(P0, edges, rel, ref, transform, robust, robust_scale, max_iters, damping,
-                 convergence_tol):
+                 convergence_tol, prior):
     n = P0.shape[0]
     nb, ei, ej, R, mask = _padded_graph(n, edges, rel)
+    wts = np.ones(len(mask))
+    wts[: len(edges)] = prior
     P = np.tile(np.eye(4), (nb, 1, 1))
     P[:n] = P0
     dt = _solve_dtype()
@@ -329,7 +238,7 @@ def _joint_solve(P0, edges, rel, ref, transform, robust, robust_scale, max_iters
         robust="none" if robust is None else robust,
         robust_scale=None if isinstance(robust_scale, str) else float(robust_scale),
         max_iters=int(max_iters), damping=float(damping), convergence_tol=float(convergence_tol),
-        edge_mask=mask)
+        edge_mask=mask, edge_weights=jnp.asarray(wts, dt))
     sol = jax.tree_util.tree_map(np.asarray, sol)
     poses = sol.poses[:n].astype(np.float64)
     poses[ref] = np.eye(4)
@@ -367,7 +276,11 @@ def bundle_register(splats, ref=0, pairs="auto", *, transform="se3", init="globa
         ref: index of the reference splat, held at the identity. Default 0.
         pairs: ``"auto"`` (chain ``0-1-...-(N-1)`` plus loop closure ``(N-1, 0)``), an explicit
             ``[(i, j), ...]`` list, or (extension) a dict ``{(i, j): T_ij}`` of relative poses
-            measured elsewhere -- then no ``register`` call is made.
+            measured elsewhere -- then no ``register`` call is made. (Extension) ``"overlap"``:
+            every pair whose surfaces overlap at the initial poses (the ``(N, 4, 4)`` ``init``,
+            else the chain of the ``"auto"`` edges, registered first), each edge weighted by
+            the overlap its registration estimated (:mod:`splatreg.pipelines.overlap_pairs`);
+            ``"auto"`` edges are added where the overlapping pairs leave a splat unconnected.
         transform: ``"se3"`` or ``"sim3"`` (edges and poses).
         init: the pairwise init: a string / ``None`` forwarded to every :func:`register`
             (default ``"global"``), one ``(4, 4)`` used for every edge, or (extension) an
@@ -409,14 +322,22 @@ def bundle_register(splats, ref=0, pairs="auto", *, transform="se3", init="globa
         edges, rel = _measured_pairs(pairs, n)
         _check_connected(edges, n, ref)
         infos = [{} for _ in edges]
+    elif _pair_mode(pairs) == "overlap":
+        edges, rel, infos = _overlap_graph(splats, ref, init_of, P_init, transform,
+                                           register_kwargs)
     else:
-        edges = _check_edges(auto_pairs(n) if _is_auto(pairs) else list(pairs), n)
+        edges = _check_edges(auto_pairs(n) if _pair_mode(pairs) else list(pairs), n)
         _check_connected(edges, n, ref)
         rel, infos = _measure_edges(splats, edges, init_of, transform, register_kwargs) \
             if edges else (np.zeros((0, 4, 4)), [])
+    conf = [edge_confidence(i) for i in infos]
+    prior = [w for _, w in conf] if _pair_mode(pairs) == "overlap" else [1.0] * len(conf)
     t1 = time.perf_counter()
     info = _solve_and_package(n, ref, edges, rel, infos, P_init, transform, robust,
-                              robust_scale, reject_threshold, max_iters, damping, convergence_tol)
+                              robust_scale, reject_threshold, max_iters, damping, convergence_tol,
+                              np.asarray(prior, np.float64))
+    info = replace(info, edge_overlap=np.asarray([o for o, _ in conf], np.float64),
+                   edge_weight=np.asarray(prior, np.float64))
     poses = [p.copy() for p in info.poses]
     out = [poses]
     if fuse:
@@ -427,12 +348,36 @@ def bundle_register(splats, ref=0, pairs="auto", *, transform="se3", init="globa
     return out[0] if len(out) == 1 else tuple(out)
 
 
-def _is_auto(pairs) -> bool:
+def _pair_mode(pairs):
+    """``"auto"`` / ``"overlap"`` for those strings, ``None`` for an edge list or dict."""
     if isinstance(pairs, str):
-        if pairs != "auto":
-            raise ValueError(f"pairs: expected 'auto', an edge list or a dict, got {pairs!r}")
-        return True
-    return False
+        if pairs not in ("auto", "overlap"):
+            raise ValueError(f"pairs: expected 'auto', 'overlap', an edge list or a dict, "
+                             f"got {pairs!r}")
+        return pairs
+    return None
+
+
+def _overlap_graph(splats, ref, init_of, P_init, transform, register_kwargs):
+    """The ``pairs="overlap"`` edges and their measurements: the overlapping pairs at
+    ``P_init`` (else at the chain of the registered ``"auto"`` edges), then the ``"auto"`` edges
+    a disconnected graph still needs."""
+    n = len(splats)
+    edges, rel, infos = [], np.zeros((0, 4, 4)), []
+    P = P_init
+    if P is None:
+        edges = auto_pairs(n)
+        rel, infos = _measure_edges(splats, edges, init_of, transform, register_kwargs)
+        P = chain_poses(n, edges, rel, ref)
+    extra = overlap_edges(splats, P, edges)
+    if P_init is not None:
+        extra += [e for e in auto_pairs(n) if not joins(extra, e, n)]
+    if extra:
+        r2, i2 = _measure_edges(splats, extra, lambda i, j: np.linalg.inv(P[i]) @ P[j],
+                                transform, register_kwargs)
+        edges, rel, infos = edges + extra, np.concatenate([rel, r2]), infos + i2
+    _check_connected(edges, n, ref)
+    return edges, rel, infos
 
 
 def _check_splats(splats, ref):
@@ -450,14 +395,15 @@ def _check_splats(splats, ref):
 
 
 def _solve_and_package(n, ref, edges, rel, infos, P_init, transform, robust, robust_scale,
-                       reject_threshold, max_iters, damping, convergence_tol) -> BundleResult:
+                       reject_threshold, max_iters, damping, convergence_tol,
+                       prior) -> BundleResult:
     chain = chain_poses(n, edges, rel, ref)
     t = time.perf_counter()
     if not edges:
         return _trivial_result(n, chain)
     P0 = P_init if P_init is not None else chain
     poses, sol, m = _joint_solve(P0, edges, rel, ref, transform, robust, robust_scale, max_iters,
-                                 damping, convergence_tol)
+                                 damping, convergence_tol, prior)
     solve_s = time.perf_counter() - t
     norms = np.linalg.norm(sol.residuals[:m].astype(np.float64), axis=-1)
     cnorms = _edge_norms(chain, edges, rel, transform)

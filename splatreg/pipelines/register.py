@@ -22,18 +22,16 @@ from splatreg.core.types import validate_transform
 from splatreg.core.validation import INIT_MODES, check_option, flag_degenerate
 from splatreg.core.validation import is_point_array, points_as_gaussians
 from splatreg.quality import QualityConfig, resolve_quality
-from splatreg.pipelines.steps import INITS, check_choice, exact_similarity, initial_pose, package
+from splatreg.pipelines.steps import (
+    COLD_LAMBDA, INITS, check_choice, exact_similarity, initial_pose, package,
+)
 from splatreg.core.torch_compat import torch_compat
 
 __all__ = ["register", "merge", "Tracker", "track", "apply_transform", "default_residuals"]
 
 log = logging.getLogger("splatreg")
 
-# The default SDF term reads the anchors within 3 kernel radii among the 16-NN list of each
-# query's nearest anchor (SDF neighbours="graph"): O(N k) per iteration instead of O(N M), one
-# nearest-neighbour search per query. Beyond 3 sigma a kernel weight is < 1.2% of its peak.
-_DEFAULT_TRUNC_SIGMAS = 3.0
-_DEFAULT_SDF_K = 16  # nearest anchors per query, then cut at 3 sigma (the documented semantics)
+_TRACK_SDF_K = 16  # track()'s truncated SDF: nearest anchors per query, then cut at 3 sigma
 
 
 def apply_transform(g, T, scale=1.0):
@@ -44,21 +42,23 @@ def apply_transform(g, T, scale=1.0):
 
 
 def default_residuals(target: Gaussians, q: QualityConfig):
-    """The ICP-dominant default set ``[ICP(weight=1), SDF(sigma=auto, weight=0.3)]``.
+    """The default set ``[ICP(point_to_plane=True, robust=Truncated())]``.
 
-    ``sigma`` is in the caller's units (~2x the target's median Gaussian scale), ``n_points``
-    comes from the quality policy, and the SDF is truncated at ``3 sigma`` (see
-    ``_DEFAULT_TRUNC_SIGMAS``) over the 16-NN list of each query's nearest anchor
-    (``neighbours="graph"``), so the default solve stays O(N k) with one nearest-neighbour
-    search per term and sample.
+    Point-to-plane ICP whose rows are cut by a truncated least-squares kernel with its
+    correspondence distance re-estimated from the data at every linearisation point
+    (:class:`~splatreg.residuals.robust.Truncated`: the trimmed-ICP overlap estimate), so
+    source rows with no counterpart in the target (partial overlap, outliers) stop pulling
+    without a user-set distance. ``info["overlap_estimate"]`` is the fraction it kept and
+    ``info["correspondence_distance"]`` the distance it cut at (caller's units). ``n_points``
+    comes from the quality policy; ``target`` is unused (kept for the documented signature).
+
+    Point-to-plane rather than point-to-point, and without the reference's Gaussian-SDF term:
+    on partial real scans and on full-overlap synthetic pairs it is both more accurate and
+    several times faster (the numbers are in the README's results).
     """
-    from splatreg.residuals import ICP, SDF
+    from splatreg.residuals import ICP, Truncated
 
-    # sigma=None: derived inside the prepared state (a traced value, so targets with different
-    # scales share one compiled solve)
-    sdf = SDF(sigma=None, weight=0.3, n_points=q.n_points, trunc_sigmas=_DEFAULT_TRUNC_SIGMAS,
-              knn=_DEFAULT_SDF_K, neighbours="graph")
-    return [ICP(point_to_plane=False, weight=1.0, n_points=q.n_points), sdf]
+    return [ICP(point_to_plane=True, weight=1.0, robust=Truncated(), n_points=q.n_points)]
 
 
 def _shape_note(x) -> str:
@@ -133,7 +133,9 @@ def _solve(residuals, cp: cond.Conditioned, Tn0, *, transform, backend, max_iter
     scaled = [rescale_residual(r, cp.norm) for r in residuals]
     dt = jnp.asarray(tn.means if isinstance(tn, Gaussians) else np.zeros(1, np.float32)).dtype
     # from a cold start the builtin LM first solves on a strided source sample (coarse to fine)
-    options = {"coarse": "auto"} if backend == "builtin" and not warm else {}
+    # and damps its first steps (steps.COLD_LAMBDA)
+    options = {"coarse": "auto", "lambda_init": COLD_LAMBDA} \
+        if backend == "builtin" and not warm else {}
     Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform,
                      backend=backend, max_iters=max_iters, quality=q, target_mask=tmask,
                      source_mask=smask, prepared_target=prepared, **options)
@@ -430,7 +432,7 @@ def track(target, source, init, *, residuals=None, transform="se3", max_iters=4,
     if residuals is None:
         validate_gaussians(target, "target")
         residuals = [ICP(weight=1.0), SDF(sigma=None, weight=0.3, trunc_sigmas=trunc_sigmas,
-                                          knn=_DEFAULT_SDF_K, neighbours="graph")]
+                                          knn=_TRACK_SDF_K, neighbours="graph")]
     return _register(target, source, residuals=residuals, init=init, transform=transform,
                      max_iters=max_iters, quality=quality, warm=True)
 

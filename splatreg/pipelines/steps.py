@@ -27,6 +27,9 @@ __all__ = ["INITS", "check_choice", "initial_pose", "string_init", "feature_init
 log = logging.getLogger("splatreg")
 
 INITS = INIT_MODES  # the string inits, as validated at entry (core.validation)
+# initial LM damping (relative to diag(H)) of a cold-start solve: a Gauss-Newton step of
+# point-to-plane rows far from the optimum can jump to another basin
+COLD_LAMBDA = 1.0
 # init="fast": keypoint ICP steps polishing the RANSAC seed before the LM, only for sources of
 # more rows than this (an LM iteration costs in proportion to the source rows, a keypoint step
 # does not; the README's feature-init results measure both sides)

@@ -38,14 +38,14 @@ from splatreg.core import lie
 from splatreg.residuals.blocks import (
     map_rows, plane_jacobian, point_jacobian, sample_rows, spatial_order,
 )
-from splatreg.residuals.robust import Cauchy, Huber, RobustKernel, resolve_robust
+from splatreg.residuals.robust import Cauchy, Huber, RobustKernel, Truncated, resolve_robust
 from splatreg.core.validation import mask_of, points_of
 from splatreg.residuals.target import (
     PreparedTarget, TargetNeeds, anchor_normals, is_traced, prepare_target,
 )
 
 __all__ = [
-    "Residual", "RobustKernel", "Huber", "Cauchy", "resolve_robust", "Rows", "Inputs",
+    "Residual", "RobustKernel", "Huber", "Cauchy", "Truncated", "resolve_robust", "Rows", "Inputs",
     "dof_of", "points_of", "mask_of", "sample_rows", "point_jacobian", "plane_jacobian", "map_rows",
     "anchor_normals", "PreparedResidual", "opt_int", "opt_float", "TargetNeeds",
     "PreparedTarget", "prepare_state", "spatial_order", "SearchResidual", "source_sample",
@@ -69,6 +69,9 @@ class Rows(NamedTuple):
     contribute), ``stats`` a dict of scalar diagnostics (e.g. ``rmse`` / ``overlap``), and a
     constant floor: ``n_floor`` rejected rows that each add ``rho(floor_value)`` to the cost (the
     truncated least-squares penalty of a maximum correspondence distance; no gradient).
+    ``gate (n,)``: each row's correspondence distance, which a rejecting kernel
+    (:class:`~splatreg.residuals.robust.Truncated`) reads instead of the row norm (``None``:
+    the row norm).
     """
 
     r: Any
@@ -76,6 +79,7 @@ class Rows(NamedTuple):
     stats: dict
     n_floor: Any = 0
     floor_value: Any = 0.0
+    gate: Any = None
 
 
 class Inputs(NamedTuple):

@@ -194,7 +194,7 @@ def _select(r, dist, state: ICPState) -> Rows:
         "overlap": jnp.sum(valid & (dist <= state.overlap_distance)) / n_valid,
         "n_inliers": n_keep,
     }
-    return Rows(r, keep, stats, n_floor, floor)
+    return Rows(r, keep, stats, n_floor, floor, dist)
 
 
 def _spacing(index, points, dtype):

@@ -1,6 +1,7 @@
 """Robust kernels on residual row norms, applied by the solver through IRLS: :class:`Huber`,
-:class:`Cauchy` (fixed or adaptive MAD scale) and :func:`resolve_robust` for the ``robust=``
-argument of every residual."""
+:class:`Cauchy` (fixed or adaptive MAD scale), :class:`Truncated` (truncated least squares with
+an overlap estimated from the data) and :func:`resolve_robust` for the ``robust=`` argument of
+every residual."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RobustKernel", "Huber", "Cauchy", "resolve_robust"]
+__all__ = ["RobustKernel", "Huber", "Cauchy", "Truncated", "resolve_robust"]
 
 
 class RobustKernel(eqx.Module):
@@ -32,6 +33,14 @@ class RobustKernel(eqx.Module):
             if not (np.isfinite(s) and s > 0):
                 raise ValueError(f"{type(self).__name__}.scale: expected > 0, got {self.scale!r}")
 
+    def adaptive_scale(self, e, gate, mask):
+        """The scale at one linearisation point when ``scale`` is None: ``tuning * 1.4826 *
+        median(e)`` over the rows of ``mask`` (``gate``: see :meth:`row_cost`)."""
+        k = jnp.sum(mask)
+        srt = jnp.sort(jnp.where(mask, e, jnp.inf))
+        med = srt[jnp.maximum((k - 1) // 2, 0)]
+        return self.tuning * 1.4826 * jnp.where(k > 0, med, 1.0)
+
     @abc.abstractmethod
     def rho(self, e, s):
         """Loss of row norm ``e`` at scale ``s`` (``~ e^2 / 2`` for small ``e``)."""
@@ -39,6 +48,16 @@ class RobustKernel(eqx.Module):
     @abc.abstractmethod
     def irls_weight(self, e, s):
         """IRLS weight ``rho'(e) / e``."""
+
+    def row_cost(self, e, gate, s):
+        """The cost of rows with norms ``e``; ``gate`` is each row's correspondence distance
+        (:attr:`splatreg.residuals.base.Rows.gate`, the row norm when a term gives none), read
+        only by a kernel that rejects rows (:class:`Truncated`)."""
+        return self.rho(e, s)
+
+    def row_weight(self, e, gate, s):
+        """The IRLS weight of rows with norms ``e`` (``gate``: see :meth:`row_cost`)."""
+        return self.irls_weight(e, s)
 
 
 class Huber(RobustKernel):
@@ -65,11 +84,61 @@ class Cauchy(RobustKernel):
         return 1.0 / (1.0 + (e / s) ** 2)
 
 
-_ROBUST = {"huber": Huber, "cauchy": Cauchy}
+class Truncated(RobustKernel):
+    """Truncated least squares: ``min(e, s)^2 / 2``, so a row beyond ``s`` counts as a constant
+    and pulls on nothing (a correspondence with no counterpart in the other cloud).
+
+    The rows it cuts are those whose correspondence distance (the term's ``gate``: an ICP
+    pair's point distance, also for point-to-plane rows; the row norm otherwise) exceeds ``s``.
+    Adaptive scale (``scale=None``): the trimmed-ICP overlap estimate of Chetverikov et al.
+    (2005) at each linearisation point. With the valid distances sorted, ``e_(1) <= ... <=
+    e_(n)``, the kept fraction is ``xi* = argmin mse(xi) / xi^(1 + lam)`` over ``xi`` in
+    ``[min_overlap, 1]`` (``mse(xi)`` the mean square of the ``xi n`` smallest norms, ``lam = 2``),
+    and ``s = e_(xi* n)``. Rows drawn from one distribution are all kept (the ratio falls
+    while the tail grows slower than ``xi^3``); a far group (the part of the source the target
+    never saw) is cut where its norms jump. The scale is held while the solver tries a step,
+    so the trial cost is the same truncated loss.
+
+    Args:
+        scale: a fixed truncation distance (the residual's units), or None (adaptive).
+        min_overlap: the smallest kept fraction the adaptive scale may choose.
+    """
+
+    min_overlap: float = eqx.field(default=0.2, static=True)
+
+    lam = 2.0
+
+    def adaptive_scale(self, e, gate, mask):
+        k = jnp.sum(mask)
+        srt = jnp.sort(jnp.where(mask, gate, jnp.inf))
+        rank = jnp.arange(1, srt.shape[0] + 1, dtype=e.dtype)
+        fin = jnp.isfinite(srt)
+        mse = jnp.cumsum(jnp.where(fin, srt * srt, 0)) / rank
+        xi = rank / jnp.maximum(k, 1).astype(e.dtype)
+        ok = fin & (xi >= jnp.minimum(self.min_overlap, 1.0))
+        psi = jnp.where(ok, mse / xi ** (1.0 + self.lam), jnp.inf)
+        j = jnp.argmin(psi)
+        return jnp.where(k > 0, srt[j], 1.0)
+
+    def rho(self, e, s):
+        return 0.5 * jnp.minimum(e, s) ** 2
+
+    def irls_weight(self, e, s):
+        return (e <= s).astype(e.dtype)
+
+    def row_cost(self, e, gate, s):
+        return jnp.where(gate <= s, 0.5 * e * e, 0.5 * s * s)
+
+    def row_weight(self, e, gate, s):
+        return (gate <= s).astype(e.dtype)
+
+
+_ROBUST = {"huber": Huber, "cauchy": Cauchy, "truncated": Truncated}
 
 
 def resolve_robust(spec) -> RobustKernel | None:
-    """``None`` / ``"none"`` -> no kernel; ``"huber"`` / ``"cauchy"`` -> adaptive-scale kernel;
+    """``None`` / ``"none"`` -> no kernel; ``"huber"`` / ``"cauchy"`` / ``"truncated"`` ->
+    adaptive-scale kernel;
     ``("huber", scale)`` -> fixed scale; a :class:`RobustKernel` -> itself."""
     if spec is None or isinstance(spec, RobustKernel):
         return spec
@@ -83,5 +152,6 @@ def resolve_robust(spec) -> RobustKernel | None:
         if spec[0].strip().lower() in _ROBUST:
             return _ROBUST[spec[0].strip().lower()](spec[1])
     raise ValueError(
-        f"robust: expected None, 'huber', 'cauchy', (name, scale) or a RobustKernel, got {spec!r}"
+        f"robust: expected None, 'huber', 'cauchy', 'truncated', (name, scale) or a RobustKernel, "
+        f"got {spec!r}"
     )

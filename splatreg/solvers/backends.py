@@ -38,7 +38,7 @@ import numpy as np
 from splatreg.core import lie
 from splatreg.residuals.base import resolve_robust
 from splatreg.solvers.base import (
-    Objective, _robust_scale, evaluate, tangent_scale,
+    Objective, _robust_scale, _row_gate, evaluate, tangent_scale,
 )
 from splatreg.solvers.lm import (
     LMResult, _covariance, lm_info, prepare_run, run_lm,
@@ -67,9 +67,10 @@ def whitened_residuals(objective: Objective, T):
         m = rows.mask
         r = jnp.where(m[:, None], rows.r, 0)
         e = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(r * r, -1)))
+        gate = _row_gate(rows, e)
         kernel = resolve_robust(res.robust)
-        s = _robust_scale(kernel, e, m)
-        irls = jnp.ones_like(e) if kernel is None else kernel.irls_weight(e, s)
+        s = _robust_scale(kernel, e, m, gate)
+        irls = jnp.ones_like(e) if kernel is None else kernel.row_weight(e, gate, s)
         w = jax.lax.stop_gradient(jnp.asarray(res.weight, r.dtype) * jnp.where(m, irls, 0))
         out.append((jnp.sqrt(w)[:, None] * r).reshape(-1))
         fv = jnp.asarray(rows.floor_value, r.dtype)
@@ -96,9 +97,11 @@ def _engine_dtype(dtype):
     return jnp.dtype(jnp.float64) if jax.config.jax_enable_x64 else jnp.dtype(dtype)
 
 
-def _final(objective: Objective, T, cost0, n_steps, converged, code, max_iters: int) -> LMResult:
+def _final(objective: Objective, T, T0, n_steps, converged, code, max_iters: int) -> LMResult:
     scale = tangent_scale(objective.length_scale, objective.dof, T.dtype)
     ev = evaluate(objective, T)
+    cost0 = evaluate(objective, T0).cost
+    start_cost = evaluate(objective, T0, ev.scales).cost_ref
     cov, ok = _covariance(ev.H, scale)
     hist = jnp.full((max_iters + 1,), jnp.nan, T.dtype).at[0].set(cost0)
     hist = hist.at[jnp.maximum(n_steps, 1)].set(ev.cost)
@@ -107,6 +110,7 @@ def _final(objective: Objective, T, cost0, n_steps, converged, code, max_iters: 
         converged=converged, damping=jnp.asarray(jnp.nan, T.dtype),
         step_norm=jnp.asarray(jnp.nan, T.dtype), information=ev.H, covariance=cov,
         covariance_ok=ok, terms=ev.terms, n_valid=ev.n_valid, stats=ev.stats,
+        start_cost=start_cost,
     )
 
 
@@ -116,7 +120,6 @@ def _optimistix_core(objective: Objective, T0, rtol, atol, max_iters: int):
 
     dtype = T0.dtype
     scale = tangent_scale(objective.length_scale, objective.dof, dtype)
-    cost0 = evaluate(objective, T0).cost
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     y0 = jnp.zeros((objective.dof,), _engine_dtype(dtype))
     sol = optx.least_squares(_residual_fn, solver, y0, args=(objective, T0, scale),
@@ -126,7 +129,7 @@ def _optimistix_core(objective: Objective, T0, rtol, atol, max_iters: int):
     maxed = (sol.result == optx.RESULTS.max_steps_reached) | (
         sol.result == optx.RESULTS.nonlinear_max_steps_reached)
     code = jnp.where(ok, 0, jnp.where(maxed, 1, 2))
-    return _final(objective, T, cost0, sol.stats["num_steps"], ok, code, max_iters)
+    return _final(objective, T, T0, sol.stats["num_steps"], ok, code, max_iters)
 
 
 @eqx.filter_jit
@@ -135,7 +138,6 @@ def _jaxopt_core(objective: Objective, T0, xtol, gtol, max_iters: int):
 
     dtype = T0.dtype
     scale = tangent_scale(objective.length_scale, objective.dof, dtype)
-    cost0 = evaluate(objective, T0).cost
     fun = lambda u, obj, t0, sc: _residual_fn(u, (obj, t0, sc))  # noqa: E731
     lm = jaxopt.LevenbergMarquardt(fun, maxiter=max(max_iters, 1), stop_criterion="madsen-nielsen",
                                    xtol=xtol, gtol=gtol, solver="cholesky", materialize_jac=True,
@@ -145,7 +147,7 @@ def _jaxopt_core(objective: Objective, T0, xtol, gtol, max_iters: int):
     finite = jnp.all(jnp.isfinite(T))
     ok = finite & (state.iter_num < max(max_iters, 1))
     code = jnp.where(ok, 0, jnp.where(finite, 1, 2))
-    return _final(objective, T, cost0, state.iter_num, ok, code, max_iters)
+    return _final(objective, T, T0, state.iter_num, ok, code, max_iters)
 
 
 _ENGINE_REASONS = ("converged", "max_iters", "nonfinite")

@@ -26,7 +26,7 @@ import numpy as np
 from splatreg.core.types import Frame, Gaussians
 from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.residuals.base import (
-    PreparedResidual, Residual, dof_of, mask_of, points_of, resolve_robust, sample_rows,
+    PreparedResidual, Residual, Truncated, dof_of, mask_of, points_of, resolve_robust, sample_rows,
     spatial_order,
 )
 from splatreg.residuals.target import PreparedTarget, merge_needs, prepare_target
@@ -115,24 +115,36 @@ def tangent_scale(length_scale, dof: int, dtype):
 # --------------------------------------------------------------------------- assembly
 
 
-def _robust_scale(kernel, e, mask):
-    """Adaptive ``tuning * 1.4826 * median(e)`` over valid rows, or the kernel's fixed scale."""
+def _robust_scale(kernel, e, mask, gate=None):
+    """The kernel's fixed scale, or its adaptive scale over the rows of ``mask`` (``gate``:
+    the rows' correspondence distances, :attr:`~splatreg.residuals.base.Rows.gate`)."""
     dtype = e.dtype
     if kernel is None:
         return jnp.ones((), dtype)
     if kernel.scale is not None:
         return jnp.asarray(kernel.scale, dtype)
-    k = jnp.sum(mask)
-    srt = jnp.sort(jnp.where(mask, e, jnp.inf))
-    med = srt[jnp.maximum((k - 1) // 2, 0)]
-    s = kernel.tuning * 1.4826 * jnp.where(k > 0, med, 1.0)
+    s = jnp.asarray(kernel.adaptive_scale(e, e if gate is None else gate, mask), dtype)
     return jnp.maximum(s, jnp.finfo(dtype).tiny ** 0.5)
 
 
-def _rho(kernel, e2, s):
+def _row_gate(rows, e):
+    """Each row's correspondence distance (the row norm when the term gives none)."""
+    return e if rows.gate is None else jax.lax.stop_gradient(jnp.asarray(rows.gate, e.dtype))
+
+
+def _rho(kernel, e2, s, gate):
     if kernel is None:
         return 0.5 * e2
-    return kernel.rho(jnp.sqrt(e2), s)
+    return kernel.row_cost(jnp.sqrt(e2), gate, s)
+
+
+def _inlier_stats(kernel, gate, m, s) -> dict:
+    """``overlap_estimate``: the fraction of valid rows a rejecting kernel keeps at scale ``s``
+    and ``correspondence_distance`` that scale (only for :class:`Truncated`)."""
+    if not isinstance(kernel, Truncated):
+        return {}
+    kept = jnp.sum(m & (gate <= s)) / jnp.maximum(jnp.sum(m), 1)
+    return {"overlap_estimate": kept, "correspondence_distance": s}
 
 
 def _beyond(objective: Objective, search: Search) -> Any:
@@ -152,22 +164,25 @@ def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
     r = jnp.where(m[:, None], rows.r, 0)
     J = jnp.where(m[:, None, None], J, 0)
     e2 = jnp.sum(r * r, -1)
+    e = jnp.sqrt(e2)
+    gate = _row_gate(rows, e)
     kernel = resolve_robust(res.robust)
-    s = _robust_scale(kernel, jnp.sqrt(e2), m)
+    s = _robust_scale(kernel, e, m, gate)
     s_ref = s if ref_scale is None else ref_scale
     w = jnp.asarray(res.weight, r.dtype)
-    fl2 = jnp.asarray(rows.floor_value, r.dtype) ** 2
+    fl = jnp.asarray(rows.floor_value, r.dtype)
     nf = jnp.asarray(rows.n_floor, r.dtype)
 
     def cost_at(scale):
-        rows_cost = jnp.sum(jnp.where(m, _rho(kernel, e2, scale), 0))
-        return w * (rows_cost + nf * _rho(kernel, fl2, scale))
+        rows_cost = jnp.sum(jnp.where(m, _rho(kernel, e2, scale, gate), 0))
+        return w * (rows_cost + nf * _rho(kernel, fl * fl, scale, fl))
 
-    irls = jnp.ones_like(e2) if kernel is None else kernel.irls_weight(jnp.sqrt(e2), s)
+    irls = jnp.ones_like(e2) if kernel is None else kernel.row_weight(e, gate, s)
     wr = w * jnp.where(m, irls, 0)
     H = jnp.einsum("nki,n,nkj->ij", J, wr, J)
     g = jnp.einsum("nki,n,nk->i", J, wr, r)
-    return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), rows.stats
+    stats = {**rows.stats, **_inlier_stats(kernel, gate, m, s)}
+    return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), stats
 
 
 def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,

@@ -130,6 +130,7 @@ class LMResult(NamedTuple):
     terms: Any  # (n_res,) per-residual cost at the final pose
     n_valid: Any  # (n_res,) valid rows per residual at the final pose
     stats: tuple  # per-residual scalar diagnostics at the final pose
+    start_cost: Any = jnp.nan  # cost at the start pose under the final robust scales
 
 
 class _Carry(NamedTuple):
@@ -213,9 +214,11 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
     return _lm_loop(objective, T0, params, max_iters, solver, warm)[0]
 
 
-def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True):
+def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True, start=None):
     """:func:`lm_solve` returning ``(LMResult, final Evaluation.warm)``; ``exact=False``: the
-    greedy correspondence search of a coarse stage (see :func:`lm_solve_coarse_to_fine`)."""
+    greedy correspondence search of a coarse stage (see :func:`lm_solve_coarse_to_fine`).
+    ``start`` (default ``T0``): the pose whose cost under the final robust scales is
+    ``LMResult.start_cost`` (exact stages only)."""
     dtype = prepared_dtype(objective)
     params = lm_params(dtype) if params is None else params
     solver = DenseSolver() if solver is None else solver
@@ -236,15 +239,19 @@ def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True)
     reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
     cov, ok = _covariance(c.ev.H, scale)
     converged = (reason >= CONVERGED_STEP) & (reason <= CONVERGED_GRADIENT)
-    return _result(c, reason, cov, ok, converged), c.ev.warm
+    start_cost = jnp.asarray(jnp.nan, dtype)
+    if exact:  # the solver's own measure at the start, for "never worse than the start"
+        at = T0 if start is None else jnp.asarray(start, dtype)
+        start_cost = evaluate(objective, at, c.ev.scales, ev0.warm, hops=_SEED_HOPS).cost_ref
+    return _result(c, reason, cov, ok, converged, start_cost), c.ev.warm
 
 
-def _result(c: _Carry, reason, cov, ok, converged) -> LMResult:
+def _result(c: _Carry, reason, cov, ok, converged, start_cost) -> LMResult:
     return LMResult(
         T=c.T, cost=c.ev.cost, cost_history=c.hist, n_iters=c.it, n_accepted=c.n_acc,
         reason=reason, converged=converged, damping=c.lam, step_norm=c.step,
         information=c.ev.H, covariance=cov, covariance_ok=ok, terms=c.ev.terms,
-        n_valid=c.ev.n_valid, stats=c.ev.stats,
+        n_valid=c.ev.n_valid, stats=c.ev.stats, start_cost=start_cost,
     )
 
 
@@ -299,8 +306,9 @@ def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = 
     coarse, warm = _lm_loop(coarsen_objective(objective, stride), T0, loose, max_iters, solver,
                             None, exact=False)
     T1 = jnp.where(jnp.all(jnp.isfinite(coarse.T)), coarse.T, jnp.asarray(T0, dtype))
-    return lm_solve(objective, T1, params, max_iters=max_iters, solver=solver,
-                    warm=_fine_seeds(objective, warm, stride)), coarse
+    fine = _lm_loop(objective, T1, params, max_iters, solver, _fine_seeds(objective, warm, stride),
+                    start=T0)[0]
+    return fine, coarse
 
 
 def _fine_seeds(objective: Objective, warm, stride: int) -> tuple:
@@ -477,6 +485,8 @@ def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings:
         "stop_reason": reason,
         "rmse": _headline(records, "rmse"),
         "overlap": _headline(records, "overlap"),
+        "overlap_estimate": _headline(records, "overlap_estimate"),
+        "correspondence_distance": _headline(records, "correspondence_distance"),
         "scale": lie.host_scale(T),
         "information": np.asarray(res.information),
         "covariance": np.asarray(res.covariance) if bool(res.covariance_ok) else None,
@@ -487,6 +497,22 @@ def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings:
         "backend": backend,
         "damping": float(res.damping),
     }
+    start = float(res.start_cost)
+    info["start_cost"] = start
+    info["worse_than_start"] = worse_than_start(float(res.cost), start)
+    if info["worse_than_start"]:
+        info["converged"] = False
     if extra:
         info.update(extra)
     return info
+
+
+_WORSE_RTOL = 1e-2  # a final cost this much above the start's (same scales) is a failure
+
+
+def worse_than_start(cost: float, start_cost: float) -> bool:
+    """Whether a solve ended above its start on its own cost (the start evaluated under the
+    final robust scales, so an adaptive scale cannot hide a drift): ``cost > (1 + 1e-2) *
+    start_cost``. A NaN ``start_cost`` (not evaluated) is never worse."""
+    return bool(np.isfinite(start_cost) and cost > (1.0 + _WORSE_RTOL) * start_cost
+                + np.finfo(np.float32).tiny)

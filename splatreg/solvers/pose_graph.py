@@ -210,9 +210,10 @@ def _pin(H, b, ref, n: int, d: int, damping):
     return H, b * keep
 
 
-def _weights(e, edge_mask, t, scale, kind, graduated_steps):
-    """IRLS weights and the scale in force at iteration ``t``; ``kind`` is the traced index of
-    the kernel in :data:`ROBUST_KINDS` (so one compiled solve serves all three)."""
+def _weights(e, edge_mask, t, scale, kind, graduated_steps, prior):
+    """IRLS weights (times each edge's ``prior`` weight) and the scale in force at iteration
+    ``t``; ``kind`` is the traced index of the kernel in :data:`ROBUST_KINDS` (so one compiled
+    solve serves all three)."""
     norms = jnp.linalg.norm(e, axis=-1)
     base = jnp.where(scale > 0, scale, mad_scale(norms, edge_mask))
     c = base * jnp.exp2(jnp.maximum(graduated_steps - t, 0).astype(e.dtype))
@@ -220,7 +221,7 @@ def _weights(e, edge_mask, t, scale, kind, graduated_steps):
                                             robust_weights(norms, c, "cauchy")],
                    jnp.ones_like(norms))
     c = jnp.where(kind == 2, jnp.asarray(jnp.inf, e.dtype), c)
-    return w * edge_mask, c
+    return w * edge_mask * prior, c
 
 
 class _State(NamedTuple):
@@ -235,7 +236,7 @@ class _State(NamedTuple):
 
 @partial(jax.jit, static_argnames=("transform",))
 def _solve(poses0, edge_i, edge_j, rel, edge_mask, ref, kind, scale, max_iters, damping, tol,
-           graduated_steps, *, transform):
+           graduated_steps, prior, *, transform):
     n, d = poses0.shape[0], _dof(transform)
     dt = poses0.dtype
     tol = jnp.maximum(tol, 64 * jnp.finfo(dt).eps)  # smaller steps are rounding noise
@@ -247,7 +248,7 @@ def _solve(poses0, edge_i, edge_j, rel, edge_mask, ref, kind, scale, max_iters, 
         stop = (s.t >= max_iters) | ((s.step < tol) & (s.t >= graduated_steps))
         e = edge_residuals(s.poses, edge_i, edge_j, rel, transform)
         w, c = _weights(e, edge_mask, jnp.where(stop, jnp.maximum(s.t, graduated_steps), s.t),
-                        scale, kind, graduated_steps)
+                        scale, kind, graduated_steps, prior)
         J_i, J_j = _jacobians(e, s.poses, edge_i, edge_j, transform)
         H, b = _normal_equations(J_i, J_j, e, w, edge_i, edge_j, n)
         H, b = _pin(H, b, ref, n, d, damping)
@@ -268,7 +269,8 @@ def _solve(poses0, edge_i, edge_j, rel, edge_mask, ref, kind, scale, max_iters, 
 
 def solve_pose_graph(poses0, edge_i, edge_j, rel, *, ref=0, transform: str = "se3",
                      robust: str = "huber", robust_scale=None, max_iters=30, damping=1e-6,
-                     convergence_tol=1e-9, graduated_steps: int = 4, edge_mask=None):
+                     convergence_tol=1e-9, graduated_steps: int = 4, edge_mask=None,
+                     edge_weights=None):
     """Jointly optimise absolute poses so every edge ``T_i @ T_ij ~ T_j`` holds (compiled).
 
     Args:
@@ -287,6 +289,8 @@ def solve_pose_graph(poses0, edge_i, edge_j, rel, *, ref=0, transform: str = "se
         graduated_steps: length ``K`` of the graduated scale schedule ``c * 2^max(0, K - t)``;
             0 disables it. Ignored for ``robust="none"``.
         edge_mask: optional ``(E,)`` bool; masked edges (padding) contribute nothing.
+        edge_weights: optional ``(E,)`` non-negative confidence of each edge (e.g. its
+            estimated overlap), multiplying its IRLS weight; ``None`` = all 1.
 
     Returns:
         :class:`PoseGraphSolution`.
@@ -298,8 +302,9 @@ def solve_pose_graph(poses0, edge_i, edge_j, rel, *, ref=0, transform: str = "se
     edge_i, edge_j = jnp.asarray(edge_i, jnp.int32), jnp.asarray(edge_j, jnp.int32)
     mask = jnp.ones(edge_i.shape, bool) if edge_mask is None else jnp.asarray(edge_mask, bool)
     scale = jnp.asarray(-1.0 if robust_scale is None else robust_scale, dt)
+    prior = jnp.ones(edge_i.shape, dt) if edge_weights is None else jnp.asarray(edge_weights, dt)
     return _solve(poses0, edge_i, edge_j, jnp.asarray(rel, dt), mask, jnp.asarray(ref, jnp.int32),
                   jnp.asarray(ROBUST_KINDS.index(robust), jnp.int32), scale,
                   jnp.asarray(max_iters, jnp.int32), jnp.asarray(damping, dt),
                   jnp.asarray(convergence_tol, dt), jnp.asarray(graduated_steps, jnp.int32),
-                  transform=transform)
+                  prior, transform=transform)
