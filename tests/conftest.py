@@ -99,6 +99,22 @@ def bunny_vertices(name: str):
     return np.fromstring(rows, dtype=np.float64, sep=" ").reshape(n, 3).astype(np.float32)
 
 
+BUNNY_POINTS = 7500  # every scan thinned to one size: the bunny gates share one compiled solve
+
+
+def bunny_scan(name: str, n: int = BUNNY_POINTS):
+    """A range scan thinned to ``n`` evenly strided vertices (each scan has 30-40k), as tiny
+    isotropic Gaussians of radius 0.5 mm."""
+    import numpy as np
+
+    from splatreg.core.types import Gaussians
+
+    v = bunny_vertices(name)
+    p = v[np.linspace(0, len(v) - 1, n).astype(int)]
+    return Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                     np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
+
+
 @pytest.fixture
 def rng():
     import numpy as np

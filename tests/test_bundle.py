@@ -9,7 +9,7 @@ import pytest
 from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
 
-from conftest import BUNNY, bunny_vertices, require_data
+from conftest import BUNNY, bunny_scan, bunny_vertices, require_data
 from splatreg.solvers import pose_graph as pg
 from splatreg.pipelines.bundle import (BundleResult, auto_pairs, bundle_register, chain_poses,
                              pairwise_consistency)
@@ -410,14 +410,6 @@ def _read_bunny(name, n_pts):
                      jnp.full((m, 3), 1e-3, jnp.float32), jnp.zeros(m, jnp.float32))
 
 
-def _bunny_scan(name):
-    """Every 4th vertex of a scan as tiny isotropic Gaussians (as the register gates load them)."""
-    p = bunny_vertices(name)[::4]
-    m = len(p)
-    return Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (m, 1)),
-                     np.full((m, 3), 5e-4, np.float32), np.zeros(m, np.float32))
-
-
 def _bun_conf():
     """``{name: T_i}`` scan -> world from bun.conf: ``p_world = R(q)^T p + t``, q = (x, y, z, w)."""
     out = {}
@@ -464,7 +456,7 @@ def test_bunny_ten_scans_overlap_graph_with_default_edges_beats_its_chain():
     conf = _bun_conf()
     names = list(conf)
     GT = np.stack([conf[n] for n in names])
-    splats = [_bunny_scan(n) for n in names]
+    splats = [bunny_scan(n) for n in names]
     poses, info = bundle_register(splats, pairs="overlap", init=_perturbed(GT), return_info=True)
     rot, tr = _errors(np.stack(poses), GT)
     crot, ctr = _errors(info.chain_poses, GT)

@@ -12,7 +12,7 @@ from splatreg.pipelines.register import Tracker, merge, register, track
 from splatreg.core.types import Gaussians
 from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior
 
-from conftest import BUNNY, bunny_vertices, require_data
+from conftest import BUNNY, bunny_scan, require_data
 
 N = 4000
 
@@ -154,7 +154,7 @@ def test_real_bunny_scans_with_the_defaults_land_within_1deg_2mm_or_are_flagged(
     poses = _bunny_poses()
     outcome = []
     for k, (a, b) in enumerate(BUNNY_PAIRS):
-        tgt, src = _bunny_gaussians(a + ".ply"), _bunny_gaussians(b + ".ply")
+        tgt, src = bunny_scan(a), bunny_scan(b)
         T_gt = np.linalg.inv(poses[a + ".ply"]) @ poses[b + ".ply"]
         for seed in range(3):
             res = register(tgt, src, init=_bunny_start(T_gt, 10 * k + seed))
@@ -170,7 +170,7 @@ def test_real_bunny_scans_with_the_defaults_land_within_1deg_2mm_or_are_flagged(
 def test_bun045_bun090_with_the_defaults_from_15deg_1cm():
     require_data(BUNNY / "bun045.ply")
     poses = _bunny_poses()
-    tgt, src = _bunny_gaussians("bun045.ply"), _bunny_gaussians("bun090.ply")
+    tgt, src = bunny_scan("bun045"), bunny_scan("bun090")
     T_gt = np.linalg.inv(poses["bun045.ply"]) @ poses["bun090.ply"]
     for axis in ([0.6, 0.8, 0.0], [0.0, 0.6, -0.8]):
         delta = np.eye(4)
@@ -194,18 +194,6 @@ def _bunny_poses():
         T[:3, 3] = t
         poses[parts[1]] = T
     return poses
-
-
-_BUNNY_CACHE = {}
-
-
-def _bunny_gaussians(name, stride=4):
-    if name not in _BUNNY_CACHE:
-        p = bunny_vertices(name)[::stride]
-        n = len(p)
-        _BUNNY_CACHE[name] = Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
-                                       np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
-    return _BUNNY_CACHE[name]
 
 
 @contextlib.contextmanager

@@ -282,8 +282,9 @@ def estimate_object_pose(model, observation, *, init="fast", transform="se3", re
             string, or a 4x4 prior pose to warm-start from.
         transform: ``"se3"`` (default, rigid) or ``"sim3"`` (unknown metric scale).
         residuals, backend, max_iters, quality: forwarded to :func:`splatreg.register`. The
-            default residuals assume full overlap; for a partial view pass an overlap-safe list
-            (e.g. ``[ICP(point_to_plane=True, trim=0.5)]``).
+            default residuals reject the observation rows with no counterpart in the model
+            (:func:`splatreg.pipelines.register.default_residuals`), so a partial view needs no
+            list of its own.
         check_ambiguity: run :func:`view_ambiguity` on the result (extension; ~one vmapped call).
 
     Returns:

@@ -151,8 +151,11 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     (``[[s R, t], [0, 1]]`` for ``transform="sim3"``, with ``scale = s``; SE(3) otherwise).
     ``init``: ``None`` (identity), a 4x4, or ``"global"`` / ``"fast"`` / ``"features"`` /
     ``"robust"`` / ``"learned"``. With ``"features"`` / ``"robust"`` / ``"learned"`` and the
-    default residuals the feature registration is returned directly (the default set assumes full
-    overlap). ``refine="photometric"`` runs the opt-in photometric stage afterwards.
+    default residuals the feature registration (which ends in its own overlap-aware refine) is
+    returned directly, as the API reference documents; the default residuals themselves reject
+    source rows with no counterpart (:func:`default_residuals`), so ``init=T0`` or
+    ``init="fast"`` on a partial overlap needs no residual list. ``refine="photometric"`` runs
+    the opt-in photometric stage afterwards.
 
     The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
     and unusual units are handled and similar sizes reuse one compiled program. With the builtin
