@@ -214,11 +214,10 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
     return _lm_loop(objective, T0, params, max_iters, solver, warm)[0]
 
 
-def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True, start=None):
+def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True):
     """:func:`lm_solve` returning ``(LMResult, final Evaluation.warm)``; ``exact=False``: the
     greedy correspondence search of a coarse stage (see :func:`lm_solve_coarse_to_fine`).
-    ``start`` (default ``T0``): the pose whose cost under the final robust scales is
-    ``LMResult.start_cost`` (exact stages only)."""
+    ``LMResult.start_cost`` is ``T0``'s cost under the final robust scales."""
     dtype = prepared_dtype(objective)
     params = lm_params(dtype) if params is None else params
     solver = DenseSolver() if solver is None else solver
@@ -239,10 +238,10 @@ def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True,
     reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
     cov, ok = _covariance(c.ev.H, scale)
     converged = (reason >= CONVERGED_STEP) & (reason <= CONVERGED_GRADIENT)
-    start_cost = jnp.asarray(jnp.nan, dtype)
-    if exact:  # the solver's own measure at the start, for "never worse than the start"
-        at = T0 if start is None else jnp.asarray(start, dtype)
-        start_cost = evaluate(objective, at, c.ev.scales, ev0.warm, hops=_SEED_HOPS).cost_ref
+    # the solver's own measure at the start, for "never worse than the start" (the start's
+    # answers seed its search, so it certifies at once)
+    start_cost = evaluate(objective, T0, c.ev.scales, ev0.warm,
+                          hops=_SEED_HOPS if exact else _COARSE_HOPS, exact=exact).cost_ref
     return _result(c, reason, cov, ok, converged, start_cost), c.ev.warm
 
 
@@ -257,6 +256,7 @@ def _result(c: _Carry, reason, cov, ok, converged, start_cost) -> LMResult:
 
 _lm_jit = eqx.filter_jit(lm_solve)
 
+_WARM_LAMBDA = 1e-4  # initial damping of a stage that starts at an earlier stage's optimum
 _SEED_HOPS = 3  # greedy hops from a neighbouring row's answer (see _fine_seeds)
 _COARSE_HOPS = 4  # coarse stage: greedy hops from the previous iterate's answers
 _ENTRY_HOPS = 8  # coarse stage: greedy hops from a strided-anchor start (first evaluation)
@@ -292,7 +292,8 @@ def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = 
                             stride: int = 8):
     """Two LM stages in one program: every ``stride``-th source row first (loose tolerances:
     scaled step ``1e-4``, relative decrease ``1e-6``; the greedy approximate correspondence
-    search), then all rows from that pose with ``params`` (exact searches).
+    search), then all rows from that pose with ``params`` (exact searches; initial damping at
+    most a warm start's, since it starts at the coarse optimum).
 
     Far from the optimum most of the iterations happen on the cheap sample, and the full-size
     correspondence searches start near the surface, where they are fastest. Each stage has
@@ -306,8 +307,11 @@ def lm_solve_coarse_to_fine(objective: Objective, T0, params: LMParams | None = 
     coarse, warm = _lm_loop(coarsen_objective(objective, stride), T0, loose, max_iters, solver,
                             None, exact=False)
     T1 = jnp.where(jnp.all(jnp.isfinite(coarse.T)), coarse.T, jnp.asarray(T0, dtype))
-    fine = _lm_loop(objective, T1, params, max_iters, solver, _fine_seeds(objective, warm, stride),
-                    start=T0)[0]
+    # the full-size stage starts at the coarse optimum: no more damping than a warm start
+    warm_params = params._replace(
+        lambda_init=jnp.minimum(params.lambda_init, _WARM_LAMBDA).astype(dtype))
+    fine = _lm_loop(objective, T1, warm_params, max_iters, solver,
+                    _fine_seeds(objective, warm, stride))[0]
     return fine, coarse
 
 
@@ -332,9 +336,10 @@ def _run_compiled(objective, T0, params, max_iters, solver, stride):
     if stride > 1:
         res, coarse = lm_solve_coarse_to_fine(objective, T0, params, max_iters=max_iters,
                                               solver=solver, stride=stride)
-        return res, coarse.n_iters
-    return lm_solve(objective, T0, params, max_iters=max_iters, solver=solver), jnp.zeros(
-        (), jnp.int32)
+        return res, (coarse.n_iters, coarse.cost, coarse.start_cost)
+    nan = jnp.asarray(jnp.nan, prepared_dtype(objective))
+    return lm_solve(objective, T0, params, max_iters=max_iters, solver=solver), (
+        jnp.zeros((), jnp.int32), nan, nan)
 
 
 # --------------------------------------------------------------------------- shell
@@ -400,8 +405,10 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         ``covariance`` (its inverse, ``None`` when singular), ``residuals`` (per-term breakdown:
         ``type``, ``weight``, ``cost``, ``n_valid`` and the term's diagnostics), ``timings``
         (``prepare_s``, ``solve_s`` incl. any compilation, ``total_s``), ``quality`` (label),
-        ``transform``, ``backend`` (``"builtin"``), ``damping``; with ``coarse``, also
-        ``coarse_iters`` and ``coarse_stride`` (``n_iters`` counts the full-size stage).
+        ``transform``, ``backend`` (``"builtin"``), ``damping``, ``start_cost`` and
+        ``worse_than_start`` (see :func:`worse_than_start`; then ``converged`` is False); with
+        ``coarse``, also ``coarse_iters``, ``coarse_stride`` and ``coarse_worse_than_start``
+        (the coarse stage against its own start; ``n_iters`` counts the full-size stage).
 
     Raises:
         ValueError: bad residuals, inputs, transform, quality, ``T0`` or ``max_iters``.
@@ -415,8 +422,11 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
     stride = _check_coarse(coarse, objective)
     jax.block_until_ready(objective)
     t1 = time.perf_counter()
-    res, n_c = jax.device_get(_run_compiled(objective, T0, params, iters, solver, stride))
-    extra = {"coarse_iters": int(n_c), "coarse_stride": stride} if stride > 1 else None
+    res, (n_c, c_cost, c_start) = jax.device_get(
+        _run_compiled(objective, T0, params, iters, solver, stride))
+    extra = {"coarse_iters": int(n_c), "coarse_stride": stride,
+             "coarse_worse_than_start": worse_than_start(float(c_cost), float(c_start))} \
+        if stride > 1 else None
     t2 = time.perf_counter()
     timings = {"prepare_s": t1 - t0, "solve_s": t2 - t1, "total_s": t2 - t0}
     info = lm_info(res, objective, quality_label=q.label, timings=timings, backend="builtin",
@@ -499,11 +509,12 @@ def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings:
     }
     start = float(res.start_cost)
     info["start_cost"] = start
-    info["worse_than_start"] = worse_than_start(float(res.cost), start)
-    if info["worse_than_start"]:
-        info["converged"] = False
     if extra:
         info.update(extra)
+    info["worse_than_start"] = worse_than_start(float(res.cost), start) \
+        or bool(info.get("coarse_worse_than_start", False))
+    if info["worse_than_start"]:
+        info["converged"] = False
     return info
 
 
