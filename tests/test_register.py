@@ -10,7 +10,7 @@ import splatreg
 from splatreg import synthetic as syn
 from splatreg.pipelines.register import Tracker, merge, register, track
 from splatreg.core.types import Gaussians
-from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior
+from splatreg.residuals import ICP, SDF, Cauchy, Huber, Prior, Truncated
 
 from conftest import BUNNY, bunny_scan, require_data
 
@@ -65,6 +65,7 @@ def test_se3_result_is_rigid_and_info_complete():
         assert key in res.info, key
     assert res.info["quality"] == "full" and len(res.info["residuals"]) == 1
     assert not res.info["worse_than_start"] and 0.9 < res.info["overlap_estimate"] <= 1
+    assert res.info["start_cost"] > 10 * res.info["cost"]  # the start's cost, same scales
     assert res.info["rmse"] < 0.01 * _diag(target)
 
 
@@ -120,7 +121,9 @@ def test_rescaled_residuals_carry_robust_scales_into_the_normalised_frame():
 
 def test_explicit_residuals_and_init_matrix():
     target, source, T_gt = syn.make_pair("asymmetric", N, rotation_deg=20.0, seed=6)
-    res = register(target, source, residuals=[ICP(point_to_plane=True)], init=np.eye(4))
+    # the default set's configuration, explicit (one compiled program with the default solves)
+    res = register(target, source, residuals=[ICP(point_to_plane=True, robust=Truncated())],
+                   init=np.eye(4))
     _check(res, T_gt, target)
     assert [r["type"] for r in res.info["residuals"]] == ["ICP"]
     pri = register(target, source, residuals=[ICP(), Prior(T0=T_gt, sigmas=1e-3)], max_iters=5)

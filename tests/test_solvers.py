@@ -288,19 +288,25 @@ def test_bad_inputs_raise_before_solving():
 
 def test_a_solve_that_ends_above_its_start_is_flagged_not_converged():
     """``start_cost`` is the start pose's cost under the final robust scales; a final cost
-    above it (an adaptive scale that drifted) makes the solve not converged."""
-    from splatreg.residuals import Truncated
-    from splatreg.solvers.lm import lm_info, worse_than_start
+    above it (an adaptive scale that drifted) makes the solve not converged. (A real solve's
+    start_cost is checked through register in test_register.)"""
+    from splatreg.solvers.lm import LMResult, lm_info, worse_than_start
 
-    target, source, T_gt = synthetic.make_pair("asymmetric", 800, rotation_deg=8.0, seed=3)
-    objective, _ = prepare_objective([ICP(point_to_plane=True, robust=Truncated())], target,
-                                     source)
-    res = lm_solve(objective, jnp.eye(4, dtype=jnp.float32))
+    target, source, _ = synthetic.make_pair("asymmetric", 200, rotation_deg=8.0, seed=3)
+    objective, _ = prepare_objective([ICP()], target, source)
+    eye, z = np.eye(6), np.zeros(1)
+    res = LMResult(T=np.eye(4), cost=np.float32(2.0), cost_history=np.full(3, 2.0), n_iters=2,
+                   n_accepted=2, reason=STOP_REASONS.index("converged_cost"), converged=True,
+                   damping=1e-4, step_norm=1e-7, information=eye, covariance=eye,
+                   covariance_ok=True, terms=np.float32([2.0]), n_valid=np.int32([200]),
+                   stats=({"rmse": z[0], "overlap": 1.0, "n_inliers": 200.0},),
+                   start_cost=np.float32(50.0))
     kw = dict(quality_label="full", timings={}, backend="builtin")
     info = lm_info(res, objective, **kw)
-    assert np.isfinite(info["start_cost"]) and info["start_cost"] > 10 * info["cost"]
-    assert info["converged"] and not info["worse_than_start"]
-    info = lm_info(res._replace(start_cost=0.5 * res.cost), objective, **kw)
+    assert info["start_cost"] == 50.0 and info["converged"] and not info["worse_than_start"]
+    info = lm_info(res._replace(start_cost=np.float32(1.0)), objective, **kw)
+    assert info["worse_than_start"] and not info["converged"]
+    info = lm_info(res, objective, extra={"coarse_worse_than_start": True}, **kw)
     assert info["worse_than_start"] and not info["converged"]
     assert worse_than_start(1.02, 1.0) and not worse_than_start(1.005, 1.0)
     assert not worse_than_start(1.0, float("nan"))
