@@ -36,6 +36,44 @@ def test_fast_gate_20_uniform_rotations():
     assert np.sum(errs < 1.0) >= 19, errs
 
 
+def test_fast_on_partial_rooms_is_never_wrong_and_unflagged():
+    """init="fast" + the default LM on a room cropped to 40-60 % overlap, noise and 5 %
+    outliers: within 2 deg and 1 % of the diagonal, or converged=False. The 120 deg case is a
+    near 180 deg symmetry of the cropped room: its seed's runner-up is polished too, and the
+    tie is flagged."""
+    from splatreg.pipelines.register import register
+
+    for seed, crop, rot in ((8, 0.6, 120.0), (4, 0.5, 170.0)):
+        tgt, src, T_gt = make_pair("room", 8000, rotation_deg=rot, noise=0.002, outliers=0.05,
+                                   crop=crop, seed=seed)
+        p = np.asarray(tgt.means)
+        diag = float(np.linalg.norm(p.max(0) - p.min(0)))
+        res = register(tgt, src, init="fast")
+        e = _err(res.T, T_gt)
+        ok = e["rot_deg"] < 2.0 and e["trans"] < 0.01 * diag
+        assert ok or not res.converged, (seed, e, res.info.get("second_opinion"))
+        if "second_opinion" in res.info and res.info["second_opinion"]["ambiguous"]:
+            assert res.info["ambiguous"] and not res.converged
+
+
+def test_second_opinion_keeps_the_better_fit_and_flags_a_tie():
+    from splatreg.pipelines.steps import opinion_score, runner_up, second_opinion
+
+    good = {"overlap_estimate": 0.8, "trimmed_rmse": 0.01, "converged": True}
+    bad = {"overlap_estimate": 0.4, "trimmed_rmse": 0.03, "converged": True}
+    assert opinion_score(good) < opinion_score(bad) and opinion_score({}) == float("inf")
+    T, info = second_opinion(("A", bad), ("B", good))
+    assert T == "B" and info["converged"] and info["second_opinion"]["took"] == "runner_up"
+    T, info = second_opinion(("A", good), ("B", dict(good, trimmed_rmse=0.0105)))
+    assert T == "A" and info["ambiguous"] and not info["converged"]
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about z
+    extra = {"init_info": {"confidence": 0.1, "hypotheses": np.stack([np.eye(4), flip]),
+                           "hypothesis_scores": np.array([1.0, 1.1])}}
+    np.testing.assert_allclose(runner_up(np.eye(4), extra), flip)
+    extra["init_info"]["confidence"] = 0.5  # a clear margin: no second solve
+    assert runner_up(np.eye(4), extra) is None
+
+
 @pytest.mark.parametrize("scale", [0.8, 1.3])
 def test_fast_recovers_sim3_scale(scale):
     tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(5), scale=scale,

@@ -32,7 +32,8 @@ __all__ = ["Normalizer", "Conditioned", "condition_pair", "make_normalizer", "ta
 
 # info keys holding lengths (in the normalised frame while the solve runs) and poses
 _LENGTH_KEYS = frozenset({"rmse", "score", "runner_up_score", "hypothesis_scores", "voxel",
-                          "open3d_inlier_rmse", "correspondence_distance"})
+                          "open3d_inlier_rmse", "correspondence_distance",
+                          "trimmed_rmse"})
 _POSE_KEYS = frozenset({"hypotheses"})
 
 

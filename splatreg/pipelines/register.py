@@ -23,7 +23,8 @@ from splatreg.core.validation import INIT_MODES, check_option, flag_degenerate
 from splatreg.core.validation import is_point_array, points_as_gaussians
 from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.pipelines.steps import (
-    COLD_LAMBDA, INITS, check_choice, exact_similarity, initial_pose, package,
+    COLD_LAMBDA, INITS, check_choice, exact_similarity, initial_pose, package, runner_up,
+    second_opinion,
 )
 from splatreg.core.torch_compat import torch_compat
 
@@ -247,9 +248,13 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     if direct:
         res = package(Tn0, _direct_info(extra), norm, transform, q, extra)
     else:
-        Tn, info = _solve(res_list, cp, Tn0, transform=transform,
-                          backend=backend, max_iters=max_iters, q=q, tstate=tstate,
-                          prepared=prepared, warm=warm or _feature_seed(extra))
+        solve = lambda T: _solve(res_list, cp, T, transform=transform,  # noqa: E731
+                                 backend=backend, max_iters=max_iters, q=q, tstate=tstate,
+                                 prepared=prepared, warm=warm or _feature_seed(extra))
+        Tn, info = solve(Tn0)
+        other = runner_up(Tn0, extra) if isinstance(init, str) else None
+        if other is not None:  # a narrow init margin: polish the runner-up, keep the better
+            Tn, info = second_opinion((Tn, info), solve(other))
         res = package(Tn, info, norm, transform, q, extra)
     if refine is not None:
         res = _refine(res, target, source, transform, q, refine_kwargs)

@@ -119,3 +119,51 @@ def exact_similarity(T, s: float):
     T[:3, :3] = s * lie.host_project_to_so3(T[:3, :3] / s)
     T[3] = [0.0, 0.0, 0.0, 1.0]
     return T
+
+
+# --------------------------------------------------------------------------- second opinion
+
+_OPINION_CONFIDENCE = 0.25  # an init margin below this gets its runner-up polished too
+_OPINION_GAP_DEG = 30.0  # ... when that runner-up is a different rotation
+_OPINION_TIE = 1.25  # two polished poses whose trimmed-ICP scores are this close: ambiguous
+
+
+def runner_up(Tn0, extra):
+    """The init's best hypothesis at least 30 deg from ``Tn0`` when the init's margin
+    (``confidence``) is below 0.25, else None (normalised frame, as ``extra``)."""
+    info = extra.get("init_info") or {}
+    hyp, scores = info.get("hypotheses"), info.get("hypothesis_scores")
+    if hyp is None or scores is None or not info.get("confidence", 1.0) < _OPINION_CONFIDENCE:
+        return None
+    R0 = np.asarray(Tn0)[:3, :3]
+    R0 = R0 / np.cbrt(np.linalg.det(R0))
+    far = []
+    for H, sc in zip(np.asarray(hyp), np.asarray(scores)):
+        R = H[:3, :3] / np.cbrt(np.linalg.det(H[:3, :3]))
+        c = np.clip((np.trace(R0.T @ R) - 1.0) / 2.0, -1.0, 1.0)
+        if np.degrees(np.arccos(c)) > _OPINION_GAP_DEG:
+            far.append((float(sc), H))
+    return min(far, key=lambda f: f[0])[1] if far else None
+
+
+def opinion_score(info) -> float:
+    """The trimmed-ICP objective ``trimmed_rmse^2 / overlap_estimate^3`` of a solve's final pose
+    (lower fits better; ``inf`` when the solve has no truncated term)."""
+    ov, rm = info.get("overlap_estimate"), info.get("trimmed_rmse")
+    if ov is None or rm is None or not ov > 0:
+        return float("inf")
+    return float(rm) ** 2 / float(ov) ** 3
+
+
+def second_opinion(first, second):
+    """``(Tn, info)`` of the better of two polished solves, with ``info["second_opinion"]``;
+    a near tie (scores within 25 %) is ``ambiguous`` and not converged."""
+    (Ta, ia), (Tb, ib) = first, second
+    sa, sb = opinion_score(ia), opinion_score(ib)
+    T, info = (Tb, dict(ib)) if sb < sa else (Ta, dict(ia))
+    tie = np.isfinite(sa) and np.isfinite(sb) and max(sa, sb) <= _OPINION_TIE * min(sa, sb)
+    info["second_opinion"] = {"scores": (sa, sb), "took": "runner_up" if sb < sa else "best",
+                              "ambiguous": bool(tie)}
+    if tie:
+        info.update(ambiguous=True, converged=False)
+    return T, info

@@ -139,12 +139,16 @@ def _rho(kernel, e2, s, gate):
 
 
 def _inlier_stats(kernel, gate, m, s) -> dict:
-    """``overlap_estimate``: the fraction of valid rows a rejecting kernel keeps at scale ``s``
-    and ``correspondence_distance`` that scale (only for :class:`Truncated`)."""
+    """For :class:`Truncated` only: ``overlap_estimate``, the fraction of valid rows it keeps at
+    scale ``s``; ``correspondence_distance``, that scale; ``trimmed_rmse``, the RMS distance of
+    the kept rows (``trimmed_rmse^2 / overlap_estimate^3`` is the trimmed-ICP objective, which
+    compares poses with different overlaps)."""
     if not isinstance(kernel, Truncated):
         return {}
-    kept = jnp.sum(m & (gate <= s)) / jnp.maximum(jnp.sum(m), 1)
-    return {"overlap_estimate": kept, "correspondence_distance": s}
+    keep = m & (gate <= s)
+    n = jnp.maximum(jnp.sum(keep), 1)
+    return {"overlap_estimate": n / jnp.maximum(jnp.sum(m), 1), "correspondence_distance": s,
+            "trimmed_rmse": jnp.sqrt(jnp.sum(jnp.where(keep, gate * gate, 0)) / n)}
 
 
 def _beyond(objective: Objective, search: Search) -> Any:

@@ -497,6 +497,7 @@ def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings:
         "overlap": _headline(records, "overlap"),
         "overlap_estimate": _headline(records, "overlap_estimate"),
         "correspondence_distance": _headline(records, "correspondence_distance"),
+        "trimmed_rmse": _headline(records, "trimmed_rmse"),
         "scale": lie.host_scale(T),
         "information": np.asarray(res.information),
         "covariance": np.asarray(res.covariance) if bool(res.covariance_ok) else None,
