@@ -36,6 +36,7 @@ def test_fast_gate_20_uniform_rotations():
     assert np.sum(errs < 1.0) >= 19, errs
 
 
+@pytest.mark.slow  # two fresh programs (a room's fast init and its LM); the logic is gated below
 def test_fast_on_partial_rooms_is_never_wrong_and_unflagged():
     """init="fast" + the default LM on a room cropped to 40-60 % overlap, noise and 5 %
     outliers: within 2 deg and 1 % of the diagonal, or converged=False. The 120 deg case is a
