@@ -218,19 +218,6 @@ def grid_summary(rows) -> list[dict]:
 # --------------------------------------------------------------------------- 3. real scans
 
 
-def _bunny_start(T_gt, seed):
-    """As the test gate: ``T_gt`` perturbed 5-15 deg about a random axis and 5-10 mm."""
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    ax, d = rng.normal(size=3), rng.normal(size=3)
-    delta = np.eye(4)
-    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(rng.uniform(5, 15)) * ax
-                                         / np.linalg.norm(ax)).as_matrix()
-    delta[:3, 3] = rng.uniform(0.005, 0.01) * d / np.linalg.norm(d)
-    return delta @ T_gt
-
-
 def _real_methods():
     from splatreg.residuals import ICP
 
@@ -247,6 +234,8 @@ _REAL_PEERS = {"open3d ICP p2plane, 1 cm cap": ("open3d ICP p2plane", 0.01),
 def real_scans(pairs, seeds: int) -> list[dict]:
     """Every pair of ``pairs`` from ``seeds`` starts: error, success (< 1 deg, < 2 mm), whether
     a splatreg result said converged, and the warm time (splatreg: the second call)."""
+    from splatreg.synthetic import perturb_pose
+
     rows = []
     for k, (a, b) in enumerate(pairs):
         if not (C.BUNNY / a).exists():
@@ -255,7 +244,7 @@ def real_scans(pairs, seeds: int) -> list[dict]:
         target, source, T_gt = C.bunny_pair(a, b)
         tgt, src = np.asarray(target.means), np.asarray(source.means)
         for seed in range(seeds):
-            T0 = _bunny_start(T_gt, 10 * k + seed)
+            T0 = perturb_pose(T_gt, seed=10 * k + seed)  # as the test gate's starts
             base = {"pair": f"{a[:-4]}/{b[:-4]}", "seed": seed,
                     "start_deg": C.errors(T0, T_gt)["rot_err_deg"]}
             for name, kw in _real_methods().items():

@@ -138,17 +138,6 @@ BUNNY_PAIRS = [("bun000", "bun045"), ("bun045", "bun090"), ("bun270", "bun315"),
                ("bun315", "chin"), ("bun000", "chin")]
 
 
-def _bunny_start(T_gt, seed):
-    """``T_gt`` perturbed by 5-15 deg about a random axis and 5-10 mm in a random direction."""
-    rng = np.random.default_rng(seed)
-    ax, d = rng.normal(size=3), rng.normal(size=3)
-    delta = np.eye(4)
-    delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(rng.uniform(5, 15)) * ax
-                                         / np.linalg.norm(ax)).as_matrix()
-    delta[:3, 3] = rng.uniform(0.005, 0.01) * d / np.linalg.norm(d)
-    return delta @ T_gt
-
-
 def test_real_bunny_scans_with_the_defaults_land_within_1deg_2mm_or_are_flagged():
     """The default register on partial real scans, no distance passed: every pair above from
     three starts each lands within 1 deg / 2 mm or says converged=False; at most one start in
@@ -160,7 +149,7 @@ def test_real_bunny_scans_with_the_defaults_land_within_1deg_2mm_or_are_flagged(
         tgt, src = bunny_scan(a), bunny_scan(b)
         T_gt = np.linalg.inv(poses[a + ".ply"]) @ poses[b + ".ply"]
         for seed in range(3):
-            res = register(tgt, src, init=_bunny_start(T_gt, 10 * k + seed))
+            res = register(tgt, src, init=syn.perturb_pose(T_gt, seed=10 * k + seed))
             e = syn.pose_error(np.asarray(res.T), T_gt)
             ok = e["rot_deg"] < 1.0 and e["trans"] < 0.002
             outcome.append((a, b, seed, round(e["rot_deg"], 3), ok, res.converged))

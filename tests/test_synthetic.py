@@ -364,3 +364,16 @@ def test_bad_input_raises_value_error_naming_the_problem(call, match):
 def test_outputs_are_gaussians():
     g = S.room_scene(200, seed=0)
     assert isinstance(g, Gaussians) and len(g) == 200 and g.extras is None
+
+
+def test_perturb_pose_draws_within_its_ranges():
+    from splatreg.synthetic import perturb_pose, pose_error
+
+    T = np.eye(4)
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    for seed in range(20):
+        e = pose_error(perturb_pose(T, (5.0, 15.0), (0.005, 0.01), seed=seed), T)
+        assert 5.0 - 1e-9 <= e["rot_deg"] <= 15.0 + 1e-9
+    P = perturb_pose(np.eye(4), (0.0, 0.0), (0.005, 0.01), seed=3)
+    assert 0.005 <= np.linalg.norm(P[:3, 3]) <= 0.01
+    np.testing.assert_allclose(perturb_pose(T, seed=1), perturb_pose(T, seed=1))

@@ -64,18 +64,17 @@ from splatreg.solvers.base import (
     DenseSolver, Evaluation, NormalEquations, Objective, Solver, evaluate,
     prepare_objective, prepared_dtype, tangent_scale,
 )
+from splatreg.solvers.lm_report import (
+    CONVERGED_COST, CONVERGED_GRADIENT, CONVERGED_REASONS, CONVERGED_STEP, MAX_ITERS, NONFINITE,
+    RUNNING, STALLED, STOP_REASONS, lm_info, worse_than_start,
+)
 
 __all__ = [
     "LMParams", "LMResult", "lm_params", "lm_solve", "run_lm", "STOP_REASONS", "CONVERGED_REASONS",
     "lm_info", "initial_pose", "lm_solve_coarse_to_fine", "coarsen_objective",
-    "auto_coarse_stride", "check_max_iters",
+    "auto_coarse_stride", "check_max_iters", "worse_than_start",
 ]
 
-(RUNNING, CONVERGED_STEP, CONVERGED_COST, CONVERGED_GRADIENT, MAX_ITERS, NONFINITE,
- STALLED) = range(7)
-STOP_REASONS = ("running", "converged_step", "converged_cost", "converged_gradient", "max_iters",
-                "nonfinite", "stalled")
-CONVERGED_REASONS = frozenset({"converged_step", "converged_cost", "converged_gradient"})
 _REJECTED_XTOL_MULT = 100.0  # a rejected step this small (x xtol) also ends the solve
 _XTOL = 1e-6  # default step tolerance (scaled), at least 100 eps of the dtype
 
@@ -457,74 +456,3 @@ def _check_coarse(coarse, objective: Objective) -> int:
     if isinstance(coarse, bool) or not hasattr(coarse, "__index__") or coarse < 1:
         raise ValueError(f"coarse: expected None, 'auto' or an int stride >= 1, got {coarse!r}")
     return int(coarse)
-
-
-def _term_records(objective: Objective, terms, n_valid, stats) -> list[dict]:
-    out = []
-    for k, r in enumerate(objective.residuals):
-        rec = {"type": type(r).__name__, "weight": float(np.asarray(r.weight)),
-               "cost": float(terms[k]), "n_valid": int(n_valid[k])}
-        rec.update({name: float(v) for name, v in stats[k].items()})
-        out.append(rec)
-    return out
-
-
-def _headline(records, key):
-    for rec in records:
-        if "overlap" in rec and key in rec:
-            return rec[key]
-    for rec in records:
-        if key in rec:
-            return rec[key]
-    return None
-
-
-def lm_info(res: LMResult, objective: Objective, *, quality_label: str, timings: dict,
-            backend: str, extra: dict | None = None) -> dict:
-    """Plain-Python ``info`` dict from a (host) :class:`LMResult` (see :func:`run_lm`)."""
-    n = int(res.n_iters)
-    records = _term_records(objective, res.terms, res.n_valid, res.stats)
-    reason = STOP_REASONS[int(res.reason)]
-    T = np.asarray(res.T)
-    info = {
-        "cost": float(res.cost),
-        "cost_history": np.asarray(res.cost_history)[: n + 1],
-        "n_iters": n,
-        "n_accepted": int(res.n_accepted),
-        "converged": bool(res.converged),
-        "stop_reason": reason,
-        "rmse": _headline(records, "rmse"),
-        "overlap": _headline(records, "overlap"),
-        "overlap_estimate": _headline(records, "overlap_estimate"),
-        "correspondence_distance": _headline(records, "correspondence_distance"),
-        "trimmed_rmse": _headline(records, "trimmed_rmse"),
-        "scale": lie.host_scale(T),
-        "information": np.asarray(res.information),
-        "covariance": np.asarray(res.covariance) if bool(res.covariance_ok) else None,
-        "residuals": records,
-        "timings": timings,
-        "quality": quality_label,
-        "transform": objective.transform,
-        "backend": backend,
-        "damping": float(res.damping),
-    }
-    start = float(res.start_cost)
-    info["start_cost"] = start
-    if extra:
-        info.update(extra)
-    info["worse_than_start"] = worse_than_start(float(res.cost), start) \
-        or bool(info.get("coarse_worse_than_start", False))
-    if info["worse_than_start"]:
-        info["converged"] = False
-    return info
-
-
-_WORSE_RTOL = 1e-2  # a final cost this much above the start's (same scales) is a failure
-
-
-def worse_than_start(cost: float, start_cost: float) -> bool:
-    """Whether a solve ended above its start on its own cost (the start evaluated under the
-    final robust scales, so an adaptive scale cannot hide a drift): ``cost > (1 + 1e-2) *
-    start_cost``. A NaN ``start_cost`` (not evaluated) is never worse."""
-    return bool(np.isfinite(start_cost) and cost > (1.0 + _WORSE_RTOL) * start_cost
-                + np.finfo(np.float32).tiny)

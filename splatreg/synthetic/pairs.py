@@ -16,7 +16,7 @@ from splatreg.synthetic.shapes import (
 
 __all__ = [
     "make_transform_gt", "transform_gaussians", "add_noise", "add_outliers", "crop",
-    "make_pair", "pose_error",
+    "make_pair", "pose_error", "perturb_pose",
 ]
 
 # --------------------------------------------------------------------------- pair helpers
@@ -279,6 +279,18 @@ def make_pair(shape="asymmetric", n_target: int = 20000, n_source=None, *, rotat
     if outliers:
         src = add_outliers(src, outliers, streams[8])
     return target, transform_gaussians(src, np.linalg.inv(T_gt)), T_gt
+
+
+def perturb_pose(T, rotation_deg=(5.0, 15.0), translation=(0.005, 0.01), seed=0) -> np.ndarray:
+    """``Delta @ T``: a start off the truth ``T`` by an angle drawn uniformly from
+    ``rotation_deg`` about a random axis and a distance drawn from ``translation`` (the
+    caller's units) in a random direction, float64 ``(4, 4)`` (seeded; ``np.random``)."""
+    rng = np.random.default_rng(seed)
+    axis, direction = rng.normal(size=3), rng.normal(size=3)
+    delta = np.eye(4)
+    delta[:3, :3] = rotation_matrix(axis, rng.uniform(*rotation_deg))
+    delta[:3, 3] = rng.uniform(*translation) * direction / np.linalg.norm(direction)
+    return delta @ np.asarray(T, np.float64)
 
 
 def pose_error(T_est, T_gt) -> dict:
