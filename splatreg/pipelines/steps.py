@@ -135,12 +135,11 @@ def runner_up(Tn0, extra):
     hyp, scores = info.get("hypotheses"), info.get("hypothesis_scores")
     if hyp is None or scores is None or not info.get("confidence", 1.0) < _OPINION_CONFIDENCE:
         return None
-    R0 = np.asarray(Tn0)[:3, :3]
-    R0 = R0 / np.cbrt(np.linalg.det(R0))
+    rot = lambda T: np.asarray(T, np.float64)[:3, :3] / lie.host_scale(T)  # noqa: E731
+    R0 = rot(Tn0)
     far = []
     for H, sc in zip(np.asarray(hyp), np.asarray(scores)):
-        R = H[:3, :3] / np.cbrt(np.linalg.det(H[:3, :3]))
-        c = np.clip((np.trace(R0.T @ R) - 1.0) / 2.0, -1.0, 1.0)
+        c = np.clip((np.trace(R0.T @ rot(H)) - 1.0) / 2.0, -1.0, 1.0)
         if np.degrees(np.arccos(c)) > _OPINION_GAP_DEG:
             far.append((float(sc), H))
     return min(far, key=lambda f: f[0])[1] if far else None

@@ -77,6 +77,7 @@ __all__ = [
 
 _REJECTED_XTOL_MULT = 100.0  # a rejected step this small (x xtol) also ends the solve
 _XTOL = 1e-6  # default step tolerance (scaled), at least 100 eps of the dtype
+_WARM_LAMBDA = 1e-4  # default initial damping, and a later stage's (it starts at an optimum)
 
 
 class LMParams(NamedTuple):
@@ -91,7 +92,7 @@ class LMParams(NamedTuple):
     lambda_max: Any
 
 
-def lm_params(dtype=jnp.float32, *, xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=1e-4,
+def lm_params(dtype=jnp.float32, *, xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=_WARM_LAMBDA,
               lambda_factor=10.0, lambda_min=1e-12, lambda_max=1e12) -> LMParams:
     """Build :class:`LMParams` in ``dtype``. ``xtol`` is floored at ``10 * eps`` and ``ftol`` at
     ``2 * eps`` of the dtype (a float32 solve cannot resolve finer steps or relative decreases).
@@ -255,7 +256,6 @@ def _result(c: _Carry, reason, cov, ok, converged, start_cost) -> LMResult:
 
 _lm_jit = eqx.filter_jit(lm_solve)
 
-_WARM_LAMBDA = 1e-4  # initial damping of a stage that starts at an earlier stage's optimum
 _SEED_HOPS = 3  # greedy hops from a neighbouring row's answer (see _fine_seeds)
 _COARSE_HOPS = 4  # coarse stage: greedy hops from the previous iterate's answers
 _ENTRY_HOPS = 8  # coarse stage: greedy hops from a strided-anchor start (first evaluation)
