@@ -5,7 +5,16 @@ Grids (each source randomly rotated about its ground truth):
 * ``rotation``: the asymmetric synthetic object under uniformly drawn SO(3) rotations (SE(3)),
   plus Sim(3) cells at scale 0.8 and 1.3;
 * ``partial``: the asymmetric object with 30 / 50 / 70 % of the source cropped away;
-* ``bunny``: Stanford bunny scan pairs (ground truth from bun.conf).
+* ``bunny``: Stanford bunny scan pairs (ground truth from bun.conf);
+* ``rooms``: the synthetic room cropped by 40-60 %, 0.2 % noise, 5 % outliers, 30-170 deg;
+* ``splats``: crops of the three shared trained splats (:func:`splatreg.synthetic.split_pair`:
+  disjoint halves of the Gaussians, each plane-cut so they overlap on 57 % / 75 % of a crop,
+  0.1 % noise, 5 % outliers, a uniform random rotation).
+
+On ``rooms`` / ``splats`` the methods are whole registrations: ``register`` with
+``init="fast"`` / ``init="features"`` and the default residuals (``converged=False`` counts as
+flagged) against Open3D FPFH + RANSAC + point-to-plane ICP, and success also needs the
+translation error at the source's centroid below 1 % of the target's bbox diagonal.
 
 Methods: ``fast`` (FPFH + batched RANSAC + keypoint polish, the seed), ``fast+LM``
 (``register(init="fast", residuals=[ICP(point_to_plane=True, max_correspondence_distance=1.5
@@ -100,11 +109,59 @@ def _fast_lm(tgt, src, transform, voxel=None):
     return np.asarray(res.T), {}
 
 
+def _register_with(init):
+    def run(tgt, src, transform):
+        from splatreg.pipelines.register import register
+
+        res = register(_as_gaussians(tgt), _as_gaussians(src), init=init, transform=transform)
+        info = dict(res.info.get("init_info") or {})
+        info["ambiguous"] = not res.converged  # a registration's flag is converged=False
+        return np.asarray(res.T), info
+    return run
+
+
+def _partial_cells(grid, quick):
+    """``rooms`` / ``splats`` cells: (name, target, source, T_gt, transform)."""
+    from splatreg.io import load_ply
+    from splatreg.synthetic import split_pair
+
+    if grid == "rooms":
+        cells = [(0.4, 30.0), (0.5, 60.0), (0.6, 120.0), (0.5, 170.0)] * (1 if quick else 2)
+        for seed, (crop, rot) in enumerate(cells):
+            t, s, T = make_pair("room", 8000, rotation_deg=rot, noise=0.002, outliers=0.05,
+                                crop=crop, seed=seed)
+            yield f"room{seed}_c{crop}_{rot:.0f}deg", t, s, T, "se3"
+        return
+    for name, path in SPLATS.items():
+        if not path.exists():
+            continue
+        g = load_ply(str(path))
+        for seed in range(2 if quick else 3):
+            for keep in (0.7, 0.8):
+                t, s, T = split_pair(g, keep, noise=0.001, outliers=0.05, seed=seed)
+                yield f"{name}{seed}_k{keep}", t, s, T, "se3"
+
+
+def _centroid_error(T, T_gt, src):
+    """Translation error at the source's centroid (the origin may lie far from the scene)."""
+    c = _means(src).mean(0) if hasattr(src, "means") else np.asarray(src, np.float64).mean(0)
+    d = np.asarray(T, np.float64) - np.asarray(T_gt, np.float64)
+    return float(np.linalg.norm(d[:3, :3] @ c + d[:3, 3]))
+
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "3dgs"
+SPLATS = {"donut": SHARED / "donut" / "fused.ply",
+          "kacytran": SHARED / "kacytran1122_try_iter7000" / "point_cloud.ply",
+          "fruit": SHARED / "supersplat_fruit_drops_minimal" / "fruit_drops_minimal.ply"}
+PARTIAL_METHODS = ["register:fast", "register:features", "open3d"]
+
 METHODS = {
     "fast": lambda t, s, tr: feature_align(t, s, mode="fast", transform=tr),
     "fast+LM": _fast_lm,
     "features": lambda t, s, tr: feature_align(t, s, mode="features", transform=tr),
     "robust": lambda t, s, tr: robust_feature_align(t, s, transform=tr),
+    "register:fast": _register_with("fast"),
+    "register:features": _register_with("features"),
 }
 
 
@@ -147,6 +204,8 @@ def _synthetic(grid, n, quick):
 
 def _call(m, tgt, src, transform, voxel):
     if m == "open3d":
+        if voxel is None:  # our seed fell back (no keypoint voxel): Open3D's usual 1/33 of a diagonal
+            voxel = float(np.linalg.norm(np.ptp(_means(tgt) if hasattr(tgt, "means") else tgt, 0))) / 33
         return _o3d_register(_means(tgt) if hasattr(tgt, "means") else tgt,
                              _means(src) if hasattr(src, "means") else src,
                              voxel, transform == "sim3"), {}
@@ -155,10 +214,12 @@ def _call(m, tgt, src, transform, voxel):
     return METHODS[m](tgt, src, transform)
 
 
-def _run_cell(name, tgt, src, T_gt, transform, methods, deg, rows, first):
+def _run_cell(name, tgt, src, T_gt, transform, methods, deg, rows, first, trans_tol=None):
     """Each method runs twice on the cell: the first call (which may compile for a new shape
-    bucket) is kept in ``cold_s``, the second is the warm ``time_s``."""
+    bucket) is kept in ``cold_s``, the second is the warm ``time_s``. ``trans_tol`` (a fraction
+    of the target's bbox diagonal) adds a centroid-translation bound to success."""
     voxel = None
+    diag = float(np.linalg.norm(np.ptp(_means(tgt) if hasattr(tgt, "means") else tgt, 0)))
     for m in methods:
         status, info, times = "ok", {}, []
         for _ in range(2):
@@ -170,12 +231,14 @@ def _run_cell(name, tgt, src, T_gt, transform, methods, deg, rows, first):
             except Exception as e:  # a peer or the LM failing on a cell is a failed cell
                 T, status = np.eye(4), f"error: {type(e).__name__}: {e}"
             times.append(time.perf_counter() - t0)
-        if m == "fast" and "feature" in info:
+        if m in ("fast", "register:fast") and "feature" in info:
             voxel = info["feature"]["voxel"]
         if not np.isfinite(np.asarray(T)).all():  # a failed cell, reported (never ours so far)
             T, status = np.eye(4), "error: non-finite transform returned"
         e = pose_error(T, T_gt)
-        ok = e["rot_deg"] < deg and e["scale_err"] < 0.01
+        e["trans_centroid"] = _centroid_error(T, T_gt, src)
+        ok = e["rot_deg"] < deg and e["scale_err"] < 0.01 and (
+            trans_tol is None or e["trans_centroid"] < trans_tol * diag)
         flagged = bool(info.get("ambiguous", False))
         rows.append(dict(cell=name, method=m, transform=transform, time_s=times[1],
                          cold_s=times[0], success=bool(ok and not flagged), flagged=flagged,
@@ -203,8 +266,8 @@ def main():
     ap.add_argument("--n", type=int, default=None, help="points per synthetic cloud (20000)")
     ap.add_argument("--deg", type=float, default=2.0, help="success threshold in degrees")
     ap.add_argument("--no-lm", action="store_true", help="skip the fast+LM column")
-    ap.add_argument("--grids", default="rotation,partial,bunny",
-                    help="comma-separated subset of rotation, partial, bunny")
+    ap.add_argument("--grids", default="rotation,partial,bunny,rooms,splats",
+                    help="comma-separated subset of rotation, partial, bunny, rooms, splats")
     args = ap.parse_args()
     n = args.n or (8000 if args.quick else 20000)
     methods = ["fast", "fast+LM", "features", "robust", "open3d"]
@@ -216,10 +279,13 @@ def main():
     grids = [(g, _synthetic(g, n, args.quick)) for g in ("rotation", "partial") if g in want]
     if "bunny" in want and (DATA / "bun.conf").exists():
         grids.append(("bunny", _bunny_pairs(2 if args.quick else 4, rng)))
+    grids += [(g, _partial_cells(g, args.quick)) for g in ("rooms", "splats") if g in want]
     for grid, cells in grids:
+        partial = grid in ("rooms", "splats")
         for name, tgt, src, T_gt, tr in cells:
             start = len(rows)
-            _run_cell(name, tgt, src, T_gt, tr, methods, args.deg, rows, first)
+            _run_cell(name, tgt, src, T_gt, tr, PARTIAL_METHODS if partial else methods,
+                      args.deg, rows, first, trans_tol=0.01 if partial else None)
             for r in rows[start:]:
                 r["grid"] = grid
             print(f"{grid:8s} {name:22s} " + "  ".join(

@@ -146,9 +146,11 @@ def test_init_robust_without_open3d_falls_back_to_identity(monkeypatch, caplog, 
         res = splatreg.register(g, g2, init="robust")
     init_info = res.info["init_info"]
     assert init_info["fallback"] == "identity" and "open3d" in init_info["fallback_reason"].lower()
-    assert init_info["ambiguous"] is True and res.converged is False
+    assert init_info["ambiguous"] is True and res.converged is False and res.info["ambiguous"]
     assert any("falling back to the identity" in r.getMessage() for r in caplog.records)
-    np.testing.assert_allclose(res.T[:3, :3], np.eye(3), atol=1e-12)
+    # the identity seed (centroids aligned) is polished by the LM like any seed, still flagged
+    assert "n_iters" in res.info and np.isfinite(res.T).all()
+    np.testing.assert_allclose(res.T[:3, :3] @ res.T[:3, :3].T, np.eye(3), atol=1e-9)
 
 
 # --------------------------------------------------------------------------- degenerate input

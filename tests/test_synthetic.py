@@ -377,3 +377,20 @@ def test_perturb_pose_draws_within_its_ranges():
     P = perturb_pose(np.eye(4), (0.0, 0.0), (0.005, 0.01), seed=3)
     assert 0.005 <= np.linalg.norm(P[:3, 3]) <= 0.01
     np.testing.assert_allclose(perturb_pose(T, seed=1), perturb_pose(T, seed=1))
+
+
+def test_split_pair_gives_disjoint_overlapping_crops_with_their_truth():
+    from splatreg.synthetic import split_pair
+
+    g = S.asymmetric_object(4000, seed=5)
+    tgt, src, T = split_pair(g, 0.7, seed=2)
+    p = np.asarray(g.means, np.float64)
+    back = np.asarray(src.means, np.float64) @ T[:3, :3].T + T[:3, 3]  # source in g's frame
+    tree = cKDTree(p)
+    (ds, js), (dt, jt) = tree.query(back), tree.query(np.asarray(tgt.means, np.float64))
+    assert ds.max() < 1e-5 and dt.max() < 1e-5  # rows of g, the source moved by T_gt^-1
+    assert not set(js) & set(jt)  # no Gaussian in both
+    assert abs(len(tgt) - 0.35 * len(g)) < 0.02 * len(g)  # half the rows, 70 % of those
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match="keep"):
+        split_pair(g, 0.4)

@@ -7,6 +7,7 @@ and packaged as a :class:`~splatreg.core.types.RegisterResult`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -22,6 +23,7 @@ from splatreg.core.types import validate_transform
 from splatreg.core.validation import INIT_MODES, check_option, flag_degenerate
 from splatreg.core.validation import is_point_array, points_as_gaussians
 from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.pipelines.colour_check import flag_colour_mismatch
 from splatreg.pipelines.steps import (
     COLD_LAMBDA, INITS, check_choice, exact_similarity, initial_pose, package, runner_up,
     second_opinion,
@@ -151,12 +153,16 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     Parameters follow the API reference. ``T`` maps source points into the target frame
     (``[[s R, t], [0, 1]]`` for ``transform="sim3"``, with ``scale = s``; SE(3) otherwise).
     ``init``: ``None`` (identity), a 4x4, or ``"global"`` / ``"fast"`` / ``"features"`` /
-    ``"robust"`` / ``"learned"``. With ``"features"`` / ``"robust"`` / ``"learned"`` and the
-    default residuals the feature registration (which ends in its own overlap-aware refine) is
-    returned directly, as the API reference documents; the default residuals themselves reject
-    source rows with no counterpart (:func:`default_residuals`), so ``init=T0`` or
-    ``init="fast"`` on a partial overlap needs no residual list. ``refine="photometric"`` runs
-    the opt-in photometric stage afterwards.
+    ``"robust"`` / ``"learned"``. The default residuals reject source rows with no counterpart
+    (:func:`default_residuals`), so ``init=T0`` or ``init="fast"`` on a partial overlap needs no
+    residual list. The API reference returns the ``"features"`` / ``"robust"`` / ``"learned"``
+    registration directly under the default residuals because its defaults assume full overlap;
+    these defaults do not, so here the LM polishes that registration like any seed and its
+    stop tests decide ``converged``, which is also False when the registrar found the pose
+    ``ambiguous``. When both splats carry colour, a pose whose aligned Gaussians agree in colour
+    little better than chance is not converged either (:mod:`splatreg.pipelines.colour_check`;
+    ``info["colour_mismatch"]``). ``refine="photometric"`` runs the opt-in photometric stage
+    afterwards.
 
     The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
     and unusual units are handled and similar sizes reuse one compiled program. With the builtin
@@ -228,16 +234,13 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     _validate_pair(target, source, residuals, check_target=tstate is None)
     q = quality if isinstance(quality, QualityConfig) else resolve_quality(
         quality, target_anchors=_count(target), source_anchors=_count(source))
-    direct = (isinstance(init, str) and init in ("features", "robust", "learned")
-              and residuals is None)
     # a solve after a string init: its target preparation runs in a thread during the init
-    ahead = tstate is None and not direct and isinstance(init, str) and init in INITS
+    ahead = tstate is None and isinstance(init, str) and init in INITS
     if ahead:
         tstate = _TargetState(target)
     cp = cond.condition_pair(target, source, None if tstate is None else tstate.frame())
     norm = cp.norm
-    res_list = None if direct else (
-        residuals if residuals is not None else default_residuals(target, q))
+    res_list = residuals if residuals is not None else default_residuals(target, q)
     prefetch = _Prefetch(tstate, [rescale_residual(r, norm) for r in res_list], q) \
         if ahead else None
     try:
@@ -245,17 +248,15 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     finally:
         if prefetch is not None:
             prepared = prefetch.result()
-    if direct:
-        res = package(Tn0, _direct_info(extra), norm, transform, q, extra)
-    else:
-        solve = lambda T: _solve(res_list, cp, T, transform=transform,  # noqa: E731
-                                 backend=backend, max_iters=max_iters, q=q, tstate=tstate,
-                                 prepared=prepared, warm=warm or _feature_seed(extra))
-        Tn, info = solve(Tn0)
-        other = runner_up(Tn0, extra) if isinstance(init, str) else None
-        if other is not None:  # a narrow init margin: polish the runner-up, keep the better
-            Tn, info = second_opinion((Tn, info), solve(other))
-        res = package(Tn, info, norm, transform, q, extra)
+    solve = lambda T: _solve(res_list, cp, T, transform=transform,  # noqa: E731
+                             backend=backend, max_iters=max_iters, q=q, tstate=tstate,
+                             prepared=prepared, warm=warm or _feature_seed(extra))
+    Tn, info = solve(Tn0)
+    other = runner_up(Tn0, extra) if isinstance(init, str) else None
+    if other is not None:  # a narrow init margin: polish the runner-up, keep the better
+        Tn, info = second_opinion((Tn, info), solve(other))
+    res = _registrar_ambiguity(package(Tn, info, norm, transform, q, extra))
+    res = flag_colour_mismatch(res, target, source)
     if refine is not None:
         res = _refine(res, target, source, transform, q, refine_kwargs)
     res.info["timings"] = dict(res.info.get("timings", {}), register_s=time.perf_counter() - t0)
@@ -274,10 +275,17 @@ def _feature_seed(extra) -> bool:
 _FEATURE_INITS = ("fast", "features", "robust", "learned")
 
 
-def _direct_info(extra):
-    fi = extra.get("init_info", {}) or {}
-    return {k: fi[k] for k in ("ambiguous", "confidence", "feature", "converged", "rmse", "overlap")
-            if k in fi}
+def _registrar_ambiguity(res: RegisterResult) -> RegisterResult:
+    """``res`` not converged, with ``info["ambiguous"]``, when a feature registrar
+    (``"features"`` / ``"robust"`` / ``"learned"``) found its pose ambiguous."""
+    fi = res.info.get("init_info") or {}
+    if res.info.get("init") not in _REGISTRARS or not fi.get("ambiguous"):
+        return res
+    info = dict(res.info, ambiguous=True, converged=False)
+    return dataclasses.replace(res, converged=False, info=info)
+
+
+_REGISTRARS = ("features", "robust", "learned")
 
 
 def _refine(res, target, source, transform, q, refine_kwargs):

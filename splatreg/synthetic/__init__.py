@@ -29,7 +29,7 @@ seed (an int, a ``numpy.random.Generator`` or a JAX PRNG key), and returns ``Gau
 
 from splatreg.synthetic.pairs import (
     add_noise, add_outliers, crop, make_pair, make_transform_gt, perturb_pose, pose_error,
-    transform_gaussians,
+    split_pair, transform_gaussians,
 )
 from splatreg.synthetic.primitives import (
     Box, Capsule, Cylinder, Ellipsoid, random_rotation, rotation_matrix,
@@ -43,6 +43,6 @@ __all__ = [
     "Shape", "SurfaceSample", "SHAPE_NAMES", "SH_C0", "get_shape", "sample_surface",
     "splat_from_surface", "asymmetric_object", "symmetric_object", "room_scene",
     "Ellipsoid", "Box", "Capsule", "Cylinder", "random_rotation", "rotation_matrix",
-    "make_transform_gt", "transform_gaussians", "add_noise", "add_outliers", "crop", "make_pair",
+    "make_transform_gt", "transform_gaussians", "add_noise", "add_outliers", "crop", "make_pair", "split_pair",
     "pose_error", "perturb_pose",
 ]

@@ -16,7 +16,7 @@ from splatreg.synthetic.shapes import (
 
 __all__ = [
     "make_transform_gt", "transform_gaussians", "add_noise", "add_outliers", "crop",
-    "make_pair", "pose_error", "perturb_pose",
+    "make_pair", "split_pair", "pose_error", "perturb_pose",
 ]
 
 # --------------------------------------------------------------------------- pair helpers
@@ -279,6 +279,41 @@ def make_pair(shape="asymmetric", n_target: int = 20000, n_source=None, *, rotat
     if outliers:
         src = add_outliers(src, outliers, streams[8])
     return target, transform_gaussians(src, np.linalg.inv(T_gt)), T_gt
+
+
+def split_pair(g: Gaussians, keep: float = 0.7, *, rotation_deg=None, translation=None,
+               noise: float = 0.0, outliers: float = 0.0, seed=0):
+    """Two partial captures of one splat with known ground truth: ``(target, source, T_gt)``.
+
+    The splat's rows are split at random into two disjoint halves (so no Gaussian is in both,
+    as in two captures of one scene); along a seeded random direction the target half keeps its
+    rows below the ``keep`` quantile and the source half those above the ``1 - keep`` quantile,
+    so the two overlap on the middle ``2 keep - 1`` of the object (``(2 keep - 1) / keep`` of
+    each crop: 0.57 at the default 0.7). ``noise`` (a fraction of the bbox diagonal) and
+    ``outliers`` degrade the source as in :func:`make_pair`; ``rotation_deg`` is as there, with
+    ``None`` drawing a uniform random rotation; ``T_gt`` maps source points into the target.
+    """
+    g = validate_gaussians(g, "g")
+    keep = _check_frac(keep, "keep")
+    if not keep > 0.5:
+        raise ValueError(f"keep: expected in (0.5, 1) so the crops overlap, got {keep!r}")
+    st = _streams(seed, 7)
+    d = _unit(st[0].normal(size=3))
+    order = st[1].permutation(len(g))
+    halves = np.sort(order[: len(g) // 2]), np.sort(order[len(g) // 2:])
+    proj = _np(g.means) @ d
+    lo, hi = np.quantile(proj, [1.0 - keep, keep])
+    tgt = _take(g, halves[0][proj[halves[0]] <= hi])
+    src = _take(g, halves[1][proj[halves[1]] >= lo])
+    diag = _bbox_diag(g)
+    if rotation_deg is None:
+        rotation_deg = np.asarray(lie.quat_to_rotmat(_unit(st[2].normal(size=4))), np.float64)
+    T_gt = _resolve_T(rotation_deg, translation, 1.0, "se3", st[3], st[4], diag)
+    if noise:
+        src = add_noise(src, float(noise) * diag, st[5])
+    if outliers:
+        src = add_outliers(src, outliers, st[6])
+    return tgt, transform_gaussians(src, np.linalg.inv(T_gt)), T_gt
 
 
 def perturb_pose(T, rotation_deg=(5.0, 15.0), translation=(0.005, 0.01), seed=0) -> np.ndarray:

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import Gaussians
+from splatreg.geometry.sh import SH_C0
 from splatreg.synthetic.primitives import (
     Box, Cylinder, Ellipsoid, _capsule, _rng, _rz, _streams, _unit,
 )
@@ -19,7 +20,6 @@ __all__ = [
     "splat_from_surface", "asymmetric_object", "symmetric_object", "room_scene",
 ]
 
-SH_C0 = 0.28209479177387814
 
 # --------------------------------------------------------------------------- shapes
 

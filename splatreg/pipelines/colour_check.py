@@ -1,0 +1,91 @@
+"""The colour check of a registration: do the aligned Gaussians agree in colour?
+
+Geometry alone does not always determine a pose: a flat or near-symmetric overlap fits a
+180 deg flip as tightly as the truth, and on a trained splat's low-opacity floaters a wrong pose
+can even fit tighter. Two captures of one scene agree in colour where they overlap, so the
+colour of each aligned source Gaussian against its nearest target Gaussian tells a right pose
+from a wrong one that geometry cannot.
+
+:func:`colour_mismatch` is that agreement as one number: the median colour distance of the
+aligned pairs (the ``overlap`` fraction of source rows nearest the target), placed between the
+target's own nearest-neighbour colour distance (0: as consistent as the target with itself) and
+the distance of random target pairs (1: no better than chance). :func:`flag_colour_mismatch`
+marks a result above :data:`COLOUR_MISMATCH_MAX` as not converged, saying why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from splatreg.core.types import Gaussians, RegisterResult
+from splatreg.geometry.sh import SH_C0
+from splatreg.search.host import host_tree
+
+__all__ = ["COLOUR_MISMATCH_MAX", "rgb_of", "colour_mismatch", "flag_colour_mismatch"]
+
+COLOUR_MISMATCH_MAX = 0.25  # above this the aligned pairs agree little better than chance
+_N_SOURCE = 4096  # source rows sampled for the check
+_N_TARGET = 65536  # target rows the nearest neighbours are drawn from
+_MIN_SPREAD = 1e-3  # colour spread (random pairs minus neighbours) below this: uninformative
+
+
+def rgb_of(g) -> np.ndarray | None:
+    """``(N, 3)`` float64 base colour of a splat's Gaussians (RGB, or ``0.5 + C0 * f_dc`` of SH
+    coefficients ``(N, K, 3)``), or ``None`` when it carries no colour."""
+    if not isinstance(g, Gaussians) or g.colors is None:
+        return None
+    c = np.asarray(g.colors, np.float64)
+    if c.ndim == 3:
+        return 0.5 + SH_C0 * c[:, 0, :]
+    return c if c.ndim == 2 and c.shape[1] == 3 else None
+
+
+def _sample(n: int, k: int, rng) -> np.ndarray:
+    return np.arange(n) if n <= k else np.sort(rng.choice(n, k, replace=False))
+
+
+def colour_mismatch(target, source, T, overlap: float = 0.5, *, seed: int = 0) -> float | None:
+    """How little the colours of ``source`` aligned by ``T`` (4x4, source -> target) agree with
+    the target's, on the ``overlap`` fraction of source rows nearest the target (see the module
+    docstring; about 0 for a right pose, near 1 or more for a wrong one). ``None`` when either
+    splat has no colour or the target's colours are too uniform to tell (spread below 1e-3)."""
+    ct, cs = rgb_of(target), rgb_of(source)
+    if ct is None or cs is None or len(ct) < 3 or len(cs) < 1:
+        return None
+    rng = np.random.default_rng(seed)
+    ti = _sample(len(ct), _N_TARGET, rng)
+    si = _sample(len(cs), _N_SOURCE, rng)
+    tp = np.asarray(target.means, np.float64)[ti]
+    T = np.asarray(T, np.float64)
+    sp = np.asarray(source.means, np.float64)[si] @ T[:3, :3].T + T[:3, 3]
+    query = host_tree(tp)
+    d, j = (a[:, 0] for a in query(sp, 1))
+    keep = np.argsort(d, kind="stable")[: max(1, int(np.clip(overlap, 0.05, 1.0) * len(si)))]
+    pair = np.median(np.abs(ct[ti][j[keep]] - cs[si][keep]).sum(1))
+    probe = _sample(len(ti), _N_SOURCE, rng)
+    _, jj = query(tp[probe], 2)
+    self_ = np.median(np.abs(ct[ti][jj[:, 1]] - ct[ti][probe]).sum(1))
+    a, b = rng.integers(0, len(ti), (2, _N_SOURCE))
+    chance = np.median(np.abs(ct[ti][a] - ct[ti][b]).sum(1))
+    if not chance - self_ > _MIN_SPREAD:
+        return None
+    return float((pair - self_) / (chance - self_))
+
+
+def flag_colour_mismatch(res: RegisterResult, target, source) -> RegisterResult:
+    """``res`` with ``info["colour_mismatch"]`` (:func:`colour_mismatch` at ``res.T`` on the
+    solve's ``overlap_estimate``, 0.5 without one) and, above :data:`COLOUR_MISMATCH_MAX`,
+    ``converged=False`` and ``info["colour_check"]`` saying why; ``res`` itself when the splats
+    carry no usable colour."""
+    m = colour_mismatch(target, source, res.T, res.info.get("overlap_estimate") or 0.5)
+    if m is None:
+        return res
+    info = dict(res.info, colour_mismatch=m)
+    if not m > COLOUR_MISMATCH_MAX:
+        return dataclasses.replace(res, info=info)
+    info.update(converged=False, colour_check=(
+        f"the aligned Gaussians' colours agree little better than chance (mismatch {m:.2f} > "
+        f"{COLOUR_MISMATCH_MAX}); the geometry fits, but this is likely a wrong pose"))
+    return dataclasses.replace(res, converged=False, info=info)
