@@ -28,6 +28,14 @@ def test_colour_mismatch_is_near_zero_at_the_truth_and_high_for_a_flip():
     assert colour_mismatch(tgt, src, _flip_about_centroid(T, src), 0.9) > COLOUR_MISMATCH_MAX
 
 
+def test_colour_mismatch_ignores_a_change_of_exposure_between_captures():
+    tgt, src, T = make_pair("asymmetric", 4000, rotation_deg=20.0, noise=0.002, seed=3)
+    brighter = src.replace(colors=np.asarray(src.colors) * np.float32([1.2, 1.1, 0.9]) + 0.05)
+    np.testing.assert_allclose(colour_mismatch(tgt, brighter, T, 0.9),
+                               colour_mismatch(tgt, src, T, 0.9), atol=1e-12)
+    assert colour_mismatch(tgt, brighter, _flip_about_centroid(T, src), 0.9) > COLOUR_MISMATCH_MAX
+
+
 def test_colour_mismatch_needs_colour_that_varies():
     tgt, src, T = make_pair("asymmetric", 2000, seed=0)
     assert colour_mismatch(tgt.replace(colors=None), src, T) is None

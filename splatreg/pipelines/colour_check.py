@@ -6,11 +6,14 @@ can even fit tighter. Two captures of one scene agree in colour where they overl
 colour of each aligned source Gaussian against its nearest target Gaussian tells a right pose
 from a wrong one that geometry cannot.
 
-:func:`colour_mismatch` is that agreement as one number: the median colour distance of the
-aligned pairs (the ``overlap`` fraction of source rows nearest the target), placed between the
-target's own nearest-neighbour colour distance (0: as consistent as the target with itself) and
-the distance of random target pairs (1: no better than chance). :func:`flag_colour_mismatch`
-marks a result above :data:`COLOUR_MISMATCH_MAX` as not converged, saying why.
+:func:`colour_mismatch` is that agreement as one number. On the ``overlap`` fraction of source
+rows nearest the target it takes the rank (Spearman) correlation of the paired colours, channel
+by channel, and divides it by the same correlation of the target's Gaussians with their own
+nearest neighbours; the mismatch is one minus that ratio: about 0 for a right pose (as
+consistent as the target with itself), about 1 for pairs no better than chance. Ranks make it
+blind to a change of exposure or white balance between the captures (any increasing map of each
+channel). :func:`flag_colour_mismatch` marks a result above :data:`COLOUR_MISMATCH_MAX` as not
+converged, saying why.
 """
 
 from __future__ import annotations
@@ -25,10 +28,12 @@ from splatreg.search.host import host_tree
 
 __all__ = ["COLOUR_MISMATCH_MAX", "rgb_of", "colour_mismatch", "flag_colour_mismatch"]
 
-COLOUR_MISMATCH_MAX = 0.25  # above this the aligned pairs agree little better than chance
+COLOUR_MISMATCH_MAX = 0.3  # above this the aligned pairs' colours correlate far less than
+# the target's own neighbours'
 _N_SOURCE = 4096  # source rows sampled for the check
 _N_TARGET = 65536  # target rows the nearest neighbours are drawn from
-_MIN_SPREAD = 1e-3  # colour spread (random pairs minus neighbours) below this: uninformative
+_MIN_SPREAD = 1e-3  # target colours varying less than this (std): uninformative
+_MIN_SELF = 0.1  # neighbours' colour correlation below this (colour is noise): uninformative
 
 
 def rgb_of(g) -> np.ndarray | None:
@@ -46,32 +51,45 @@ def _sample(n: int, k: int, rng) -> np.ndarray:
     return np.arange(n) if n <= k else np.sort(rng.choice(n, k, replace=False))
 
 
+def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean over colour channels of the Spearman correlation of ``a`` and ``b`` (``(n, 3)``);
+    channels without spread in either are skipped (``nan`` when none is left)."""
+    out = []
+    for k in range(a.shape[1]):
+        if np.ptp(a[:, k]) == 0 or np.ptp(b[:, k]) == 0:
+            continue
+        ra, rb = (np.argsort(np.argsort(x[:, k], kind="stable")).astype(np.float64) for x in (a, b))
+        ra -= ra.mean()
+        rb -= rb.mean()
+        out.append(float(ra @ rb / np.sqrt((ra @ ra) * (rb @ rb))))
+    return float(np.mean(out)) if out else float("nan")
+
+
 def colour_mismatch(target, source, T, overlap: float = 0.5, *, seed: int = 0) -> float | None:
     """How little the colours of ``source`` aligned by ``T`` (4x4, source -> target) agree with
     the target's, on the ``overlap`` fraction of source rows nearest the target (see the module
-    docstring; about 0 for a right pose, near 1 or more for a wrong one). ``None`` when either
-    splat has no colour or the target's colours are too uniform to tell (spread below 1e-3)."""
+    docstring: about 0 for a right pose, about 1 for a wrong one). ``None`` when either splat
+    has no colour, the target's colours barely vary (std below 1e-3) or do not agree between
+    neighbours (rank correlation below 0.1), so colour cannot tell."""
     ct, cs = rgb_of(target), rgb_of(source)
-    if ct is None or cs is None or len(ct) < 3 or len(cs) < 1:
+    if ct is None or cs is None or len(ct) < 3 or len(cs) < 3 or not ct.std() > _MIN_SPREAD:
         return None
     rng = np.random.default_rng(seed)
     ti = _sample(len(ct), _N_TARGET, rng)
     si = _sample(len(cs), _N_SOURCE, rng)
-    tp = np.asarray(target.means, np.float64)[ti]
+    tp, ct = np.asarray(target.means, np.float64)[ti], ct[ti]
     T = np.asarray(T, np.float64)
     sp = np.asarray(source.means, np.float64)[si] @ T[:3, :3].T + T[:3, 3]
     query = host_tree(tp)
     d, j = (a[:, 0] for a in query(sp, 1))
-    keep = np.argsort(d, kind="stable")[: max(1, int(np.clip(overlap, 0.05, 1.0) * len(si)))]
-    pair = np.median(np.abs(ct[ti][j[keep]] - cs[si][keep]).sum(1))
+    keep = np.argsort(d, kind="stable")[: max(3, int(np.clip(overlap, 0.05, 1.0) * len(si)))]
     probe = _sample(len(ti), _N_SOURCE, rng)
     _, jj = query(tp[probe], 2)
-    self_ = np.median(np.abs(ct[ti][jj[:, 1]] - ct[ti][probe]).sum(1))
-    a, b = rng.integers(0, len(ti), (2, _N_SOURCE))
-    chance = np.median(np.abs(ct[ti][a] - ct[ti][b]).sum(1))
-    if not chance - self_ > _MIN_SPREAD:
+    self_ = _rank_correlation(ct[jj[:, 1]], ct[probe])
+    if not self_ > _MIN_SELF:
         return None
-    return float((pair - self_) / (chance - self_))
+    pair = _rank_correlation(ct[j[keep]], cs[si][keep])
+    return float(1.0 - (pair if np.isfinite(pair) else 0.0) / self_)
 
 
 def flag_colour_mismatch(res: RegisterResult, target, source) -> RegisterResult:
@@ -86,6 +104,7 @@ def flag_colour_mismatch(res: RegisterResult, target, source) -> RegisterResult:
     if not m > COLOUR_MISMATCH_MAX:
         return dataclasses.replace(res, info=info)
     info.update(converged=False, colour_check=(
-        f"the aligned Gaussians' colours agree little better than chance (mismatch {m:.2f} > "
-        f"{COLOUR_MISMATCH_MAX}); the geometry fits, but this is likely a wrong pose"))
+        f"the aligned Gaussians' colours agree far less than the target's own neighbours' "
+        f"(mismatch {m:.2f} > {COLOUR_MISMATCH_MAX}); the geometry fits, but the pose is "
+        f"likely wrong"))
     return dataclasses.replace(res, converged=False, info=info)
