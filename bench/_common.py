@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections import defaultdict
 import platform
@@ -142,6 +143,13 @@ def bunny_pair(target_name: str, source_name: str):
             out.append(Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
                                  np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32)))
     return out[0], out[1], np.linalg.inv(poses[target_name]) @ poses[source_name]
+
+
+def write_json(path: Path, result) -> None:
+    """``result`` as indented JSON at ``path`` (its folder made), and a line saying so."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1, default=float))
+    print(f"wrote {path}")
 
 
 def fmt(v) -> str:

@@ -122,9 +122,7 @@ def main(argv=None) -> int:
               f"lower {r['lower_s']:5.1f}  compile {r['compile_s']:5.1f}  "
               f"solve programs {r['solve_programs']}", flush=True)
     print(_table(out["cases"]))
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(out, indent=1, default=float))
-    print(f"wrote {a.out}")
+    C.write_json(a.out, out)
     return 0
 
 

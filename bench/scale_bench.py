@@ -153,9 +153,7 @@ def main(argv=None) -> int:
     cols = ["scene", "n", "method", "first_s", "warm_s", "vs_open3d", "rot_err_deg", "trans_err",
             "peak_rss_gib", "rss_rise_gib", "n_iters", "status"]
     print(C.markdown(out["rows"], cols))
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(out, indent=1, default=float))
-    print(f"wrote {a.out}")
+    C.write_json(a.out, out)
     return 0
 
 
