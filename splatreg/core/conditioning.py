@@ -185,11 +185,14 @@ def normalize(x, c, L):
 
 
 def bucket_size(n: int) -> int:
-    """Smallest ladder size >= n: multiples of 2^(floor(log2 n) - 3), so padding stays <= 12.5%."""
+    """Smallest size class >= n on a two-per-octave ladder (64, 96, 128, 192, 256, ...: 2^k and
+    1.5 x 2^k). Padding stays under 50 % (about 20 % on average) and a sequence of clouds from
+    15k to 44k rows falls in four classes, so it compiles four solve programs, not eight."""
+    n = int(n)
     if n <= 64:
         return 64
-    step = 1 << (int(np.floor(np.log2(n))) - 3)
-    return int(-(-n // step) * step)
+    half = 1 << (int(n - 1).bit_length() - 1)  # the largest power of two below n
+    return half * 3 // 2 if n <= half * 3 // 2 else half * 2
 
 
 def pad_gaussians(g: Gaussians, size: int):
