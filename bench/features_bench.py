@@ -204,8 +204,9 @@ def _synthetic(grid, n, quick):
 
 def _call(m, tgt, src, transform, voxel):
     if m == "open3d":
-        if voxel is None:  # our seed fell back (no keypoint voxel): Open3D's usual 1/33 of a diagonal
-            voxel = float(np.linalg.norm(np.ptp(_means(tgt) if hasattr(tgt, "means") else tgt, 0))) / 33
+        if voxel is None:  # our seed fell back (no keypoint voxel): 1/33 of the diagonal
+            pts = _means(tgt) if hasattr(tgt, "means") else np.asarray(tgt, np.float64)
+            voxel = float(np.linalg.norm(np.ptp(pts, 0))) / 33
         return _o3d_register(_means(tgt) if hasattr(tgt, "means") else tgt,
                              _means(src) if hasattr(src, "means") else src,
                              voxel, transform == "sim3"), {}

@@ -56,7 +56,8 @@ def test_flag_colour_mismatch_says_why_and_keeps_a_right_pose():
     wrong = dataclasses.replace(right, T=_flip_about_centroid(T, src))
     flagged = flag_colour_mismatch(wrong, tgt, src)
     assert not flagged.converged and not flagged.info["converged"]
-    assert "colour" in flagged.info["colour_check"] and flagged.info["colour_mismatch"] > COLOUR_MISMATCH_MAX
+    assert "colour" in flagged.info["colour_check"]
+    assert flagged.info["colour_mismatch"] > COLOUR_MISMATCH_MAX
     plain = RegisterResult(T=T, scale=1.0, converged=True, info={})
     assert flag_colour_mismatch(plain, tgt.replace(colors=None), src) is plain
 

@@ -38,9 +38,9 @@ on-device scan when traced), normals ``12``-NN PCA
 (:func:`splatreg.geometry.normals.estimate_anchor_normals`), RANSAC inlier distance
 ``1.5 voxel``. The two clouds' normals and descriptors are computed in parallel threads.
 Keypoint clouds are padded to a few bucket sizes (one compiled program each);
-the internals live in the private modules ``_feature_prep`` (inputs, keypoints),
-``_feature_stages`` (matching, RANSAC, sweep, refine, decision) and ``_feature_refine``
-(batched overlap-aware ICP kernels and their lookup grid).
+the internals live in :mod:`splatreg.init.keypoints` (inputs, keypoints),
+:mod:`splatreg.init.stages` (matching, RANSAC, sweep, refine, decision) and
+:mod:`splatreg.init.overlap_icp` (batched overlap-aware ICP kernels and their lookup grid).
 
 **Diagnostics** (``"features"`` / ``"robust"`` / ``"learned"``): ``info["ambiguous"]`` is set
 when the best distinct runner-up (rotation more than ``gap_deg`` away, or translation more than

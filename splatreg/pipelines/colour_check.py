@@ -28,8 +28,8 @@ from splatreg.search.host import host_tree
 
 __all__ = ["COLOUR_MISMATCH_MAX", "rgb_of", "colour_mismatch", "flag_colour_mismatch"]
 
-COLOUR_MISMATCH_MAX = 0.3  # above this the aligned pairs' colours correlate far less than
-# the target's own neighbours'
+COLOUR_MISMATCH_MAX = 0.15  # above this the aligned pairs' colours correlate clearly less than
+# the target's own neighbours' (right poses measure -0.01 to 0.03 once polished)
 _N_SOURCE = 4096  # source rows sampled for the check
 _N_TARGET = 65536  # target rows the nearest neighbours are drawn from
 _MIN_SPREAD = 1e-3  # target colours varying less than this (std): uninformative
@@ -104,7 +104,7 @@ def flag_colour_mismatch(res: RegisterResult, target, source) -> RegisterResult:
     if not m > COLOUR_MISMATCH_MAX:
         return dataclasses.replace(res, info=info)
     info.update(converged=False, colour_check=(
-        f"the aligned Gaussians' colours agree far less than the target's own neighbours' "
+        f"the aligned Gaussians' colours agree less than the target's own neighbours' "
         f"(mismatch {m:.2f} > {COLOUR_MISMATCH_MAX}); the geometry fits, but the pose is "
         f"likely wrong"))
     return dataclasses.replace(res, converged=False, info=info)
