@@ -159,9 +159,9 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     registration directly under the default residuals because its defaults assume full overlap;
     these defaults do not, so here the LM polishes that registration like any seed and its
     stop tests decide ``converged``, which is also False when the registrar found the pose
-    ``ambiguous``. When both splats carry colour, a pose whose aligned Gaussians agree in colour
-    little better than chance is not converged either (:mod:`splatreg.pipelines.colour_check`;
-    ``info["colour_mismatch"]``). ``refine="photometric"`` runs the opt-in photometric stage
+    ``ambiguous``. When both splats carry colour, a pose whose aligned Gaussians' colours
+    correlate clearly less than the target's own neighbours' is not converged either
+    (:mod:`splatreg.pipelines.colour_check`; ``info["colour_mismatch"]``). ``refine="photometric"`` runs the opt-in photometric stage
     afterwards.
 
     The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
