@@ -47,7 +47,8 @@ def _rss_gib() -> float:
 
 
 def _resampled_donut(n: int, seed: int):
-    """``n`` points drawn from the donut splat's Gaussians, as isotropic-free Gaussians."""
+    """``n`` randomly chosen rows of the donut splat, each mean replaced by a point drawn from
+    that Gaussian's own covariance."""
     from splatreg.core import lie
     from splatreg.io import load_ply
     from splatreg.synthetic.pairs import _take
@@ -140,9 +141,7 @@ def main(argv=None) -> int:
         for n in a.sizes:
             base = None
             for m in ["open3d p2plane"] + [x for x in a.methods if x != "open3d p2plane"]:
-                if m not in a.methods and m != "open3d p2plane":
-                    continue
-                r = _run_child(scene, n, m, a.timeout)
+                r = _run_child(scene, n, m, a.timeout)  # Open3D first: the others' baseline
                 if m == "open3d p2plane":
                     base = r.get("warm_s")
                 if base and r.get("warm_s"):

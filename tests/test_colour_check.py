@@ -7,6 +7,7 @@ import pytest
 
 from conftest import SPLATS, require_data
 from splatreg.core.types import RegisterResult
+from splatreg.geometry.sh import SH_C0
 from splatreg.pipelines.colour_check import (
     COLOUR_MISMATCH_MAX, colour_mismatch, flag_colour_mismatch, rgb_of,
 )
@@ -44,7 +45,7 @@ def test_colour_mismatch_needs_colour_that_varies():
     assert colour_mismatch(flat, src, T) is None
     # SH coefficients and RGB of the same colours agree
     rgb = rgb_of(tgt)
-    sh = tgt.replace(colors=((rgb - 0.5) / 0.28209479177387814)[:, None, :].astype(np.float32))
+    sh = tgt.replace(colors=((rgb - 0.5) / SH_C0)[:, None, :].astype(np.float32))
     np.testing.assert_allclose(rgb_of(sh), rgb, atol=1e-5)
 
 
