@@ -24,6 +24,7 @@ from splatreg.core.validation import INIT_MODES, check_option, flag_degenerate
 from splatreg.core.validation import is_point_array, points_as_gaussians
 from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.pipelines.colour_check import flag_colour_mismatch
+from splatreg.pipelines.pyramid import levels, seed_pose
 from splatreg.pipelines.steps import (
     COLD_LAMBDA, INITS, check_choice, exact_similarity, initial_pose, package, runner_up,
     second_opinion,
@@ -170,7 +171,10 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     rows first, then every row: ``info["coarse_iters"]`` / ``info["coarse_stride"]``), except
     after a feature seed (``"fast"`` / ``"features"`` / ``"robust"`` / ``"learned"`` without a
     fallback), which already lies within a fraction of a keypoint voxel;
-    ``info["n_iters"]`` counts the full-size iterations. Fixed robust scales and length
+    ``info["n_iters"]`` counts the full-size iterations. A pair with 49,152 or more Gaussians in
+    a cloud (and only ICP / SDF terms) is first solved on thinned copies, 24,576 rows a cloud,
+    then 4x more per level, each level and the full solve starting at the last one's pose
+    (:mod:`splatreg.pipelines.pyramid`; ``info["pyramid"]``: one record per level). Fixed robust scales and length
     fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled with the clouds). After a
     string ``init`` the solve's target preparation (k-NN lists, spatial index, normals) runs in
     a background thread while the init computes the seed, so it is mostly hidden on a machine
@@ -248,9 +252,21 @@ def _register(target, source, *, residuals, init, transform, backend="builtin", 
     finally:
         if prefetch is not None:
             prepared = prefetch.result()
-    solve = lambda T: _solve(res_list, cp, T, transform=transform,  # noqa: E731
-                             backend=backend, max_iters=max_iters, q=q, tstate=tstate,
-                             prepared=prepared, warm=warm or _feature_seed(extra))
+    warm = warm or _feature_seed(extra)
+    # a large pair: thinned levels first (splatreg.pipelines.pyramid)
+    pyramid = [] if warm or backend != "builtin" else levels(cp, res_list)
+    kw = dict(transform=transform, backend=backend, max_iters=max_iters, q=q)
+
+    def solve(T):
+        seeded, records = False, None
+        if pyramid:
+            T, seeded, records = seed_pose(
+                lambda lv, T0, w: _solve(res_list, lv, T0, warm=w, **kw), pyramid, T)
+        out = _solve(res_list, cp, T, tstate=tstate, prepared=prepared, warm=warm or seeded, **kw)
+        if records is not None:
+            out[1]["pyramid"] = records
+        return out
+
     Tn, info = solve(Tn0)
     other = runner_up(Tn0, extra) if isinstance(init, str) else None
     if other is not None:  # a narrow init margin: polish the runner-up, keep the better
