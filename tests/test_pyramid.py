@@ -32,7 +32,8 @@ def test_levels_thin_each_cloud_to_a_ladder_of_rows():
         assert len(np.unique(ids)) == len(ids) and np.all(np.diff(ids) > 0)  # distinct, in order
         assert lv.norm is cp.norm
     again = levels(cp, [ICP(point_to_plane=True)], rows=512)
-    np.testing.assert_array_equal(np.asarray(again[0].target.means), np.asarray(out[0].target.means))
+    np.testing.assert_array_equal(np.asarray(again[0].target.means),  # seeded: the same rows
+                                  np.asarray(out[0].target.means))
 
 
 def test_no_levels_for_a_small_pair_or_a_term_without_a_search():

@@ -1,5 +1,5 @@
-"""A subsampled first level for large pairs: solve on a few ten thousand Gaussians of each cloud,
-then on every row from that pose.
+"""Thinned levels for large pairs: solve on a few ten thousand Gaussians of each cloud, then on
+4x more per level, then on every row, each stage from the last one's pose.
 
 The full-size solve's own coarse stage thins only the source: its correspondence search still
 runs over the whole target, whose k-NN hops shrink with the target's spacing, so on a dense
@@ -15,8 +15,9 @@ capture.
 
 Used by :func:`splatreg.register` from a cold start with the builtin backend, when one cloud
 holds at least :data:`FROM_ROWS` Gaussians and every term is a correspondence-search term
-(:class:`~splatreg.residuals.base.SearchResidual`: ICP, SDF). A level whose pose is worse than
-its start is not used (the full solve then runs cold, as without the level).
+(:class:`~splatreg.residuals.base.SearchResidual`: ICP, SDF). A level whose pose is not finite
+or is worse than its start is not used: the next level (and the full solve) then starts from
+the last used level's pose, and runs cold (with its coarse stage) when no level was used.
 """
 
 from __future__ import annotations

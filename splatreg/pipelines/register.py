@@ -162,8 +162,8 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     stop tests decide ``converged``, which is also False when the registrar found the pose
     ``ambiguous``. When both splats carry colour, a pose whose aligned Gaussians' colours
     correlate clearly less than the target's own neighbours' is not converged either
-    (:mod:`splatreg.pipelines.colour_check`; ``info["colour_mismatch"]``). ``refine="photometric"`` runs the opt-in photometric stage
-    afterwards.
+    (:mod:`splatreg.pipelines.colour_check`; ``info["colour_mismatch"]``).
+    ``refine="photometric"`` runs the opt-in photometric stage afterwards.
 
     The solve runs on re-centred, rescaled, bucket-padded copies of both clouds, so large offsets
     and unusual units are handled and similar sizes reuse one compiled program. With the builtin
@@ -174,11 +174,11 @@ def register(target, source, *, residuals=None, init=None, transform="se3", back
     ``info["n_iters"]`` counts the full-size iterations. A pair with 49,152 or more Gaussians in
     a cloud (and only ICP / SDF terms) is first solved on thinned copies, 24,576 rows a cloud,
     then 4x more per level, each level and the full solve starting at the last one's pose
-    (:mod:`splatreg.pipelines.pyramid`; ``info["pyramid"]``: one record per level). Fixed robust scales and length
-    fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled with the clouds). After a
-    string ``init`` the solve's target preparation (k-NN lists, spatial index, normals) runs in
-    a background thread while the init computes the seed, so it is mostly hidden on a machine
-    with a spare core; the result is the same.
+    (:mod:`splatreg.pipelines.pyramid`; ``info["pyramid"]``: one record per level). Fixed
+    robust scales and length fields of ``ICP`` / ``SDF`` are in the caller's units (rescaled
+    with the clouds). After a string ``init`` the solve's target preparation (k-NN lists,
+    spatial index, normals) runs in a background thread while the init computes the seed, so it
+    is mostly hidden on a machine with a spare core; the result is the same.
 
     ``target`` / ``source`` may also be plain ``(N, 3)`` point arrays: a point cloud becomes
     isotropic Gaussians of radius half its median point spacing
