@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.conditioning import bucket_size
 from splatreg.init.overlap_icp import Cloud
 from splatreg.core.validation import host_points
 from splatreg.geometry.fpfh import fpfh_features
@@ -128,9 +129,9 @@ def _default_keypoints(n_points: int) -> int:
 
 
 def _bucket(m: int) -> int:
-    """Padded sizes ``2^k`` or ``1.5 x 2^k`` (>= 256): few distinct shapes, few compiles."""
-    p = 1 << max(8, (int(m) - 1).bit_length())
-    return p * 3 // 4 if m <= p * 3 // 4 else p
+    """Padded keypoint counts: the solve's size-class ladder
+    (:func:`splatreg.core.conditioning.bucket_size`: ``2^k`` or ``1.5 x 2^k``), at least 192."""
+    return max(192, bucket_size(m))
 
 
 def _radius_table(points, valid, radius):
