@@ -116,6 +116,6 @@ def solve_ladder(res, tn, sn, Tn, transform, max_iters, ladder):
                        "cost_initial": float(cost[idx[0]]), "cost": float(cost[idx[-1]])})
     stats = {k: float(v) for k, v in c.stats.items()}
     E = np.linalg.solve(np.asarray(c.T, np.float64), np.asarray(c.P, np.float64))
-    cos = np.clip((np.trace(E[:3, :3] / np.cbrt(np.linalg.det(E[:3, :3]))) - 1) / 2, -1, 1)
+    cos = np.clip((np.trace(E[:3, :3] / lie.host_scale(E)) - 1) / 2, -1, 1)
     stats["step_norm"] = float(np.hypot(np.arccos(cos), np.linalg.norm(E[:3, 3])))
     return levels, np.asarray(c.T, np.float64), stats, t1
