@@ -137,7 +137,7 @@ def resolve_quality(quality="full", device=None, *, target_anchors=None, source_
         cfg = _accuracy_config(quality, source_anchors)
     if free is None:
         free, _ = _free_memory(device)
-    return _fit_chunks(cfg, free, target_anchors, source_anchors)
+    return _fit_chunks(cfg, free, target_anchors)
 
 
 def _check_count(n, name: str):
@@ -207,7 +207,7 @@ def _pow2_floor(x: float) -> int:
     return 1 << max(0, int(math.floor(math.log2(max(x, 1.0)))))
 
 
-def _fit_chunks(cfg: QualityConfig, free: int, target_anchors, source_anchors) -> QualityConfig:
+def _fit_chunks(cfg: QualityConfig, free: int, target_anchors) -> QualityConfig:
     """Shrink ``jac_row_chunk`` / ``sdf_chunk_size`` (powers of two, never below ``16``, never
     above the policy's value) so one row block and one SDF block fit the chunk budget."""
     budget = _CHUNK_FRACTION * free
@@ -215,15 +215,10 @@ def _fit_chunks(cfg: QualityConfig, free: int, target_anchors, source_anchors) -
     sdf_fit = budget / (_FLOATS_PER_SDF_PAIR * _ITEMSIZE * max(m, 1))
     jac_fit = budget / (_FLOATS_PER_ROW * _ITEMSIZE)
     sdf = max(_MIN_CHUNK, min(cfg.sdf_chunk_size, _pow2_floor(sdf_fit)))
+    # not capped by the source's size: a solve with fewer rows than a block runs in one call
+    # anyway (map_rows), and a size-dependent block would split one size class's program
     jac = max(_MIN_CHUNK, min(cfg.jac_row_chunk, _pow2_floor(jac_fit)))
-    if source_anchors:
-        rows = cfg.n_points if cfg.n_points is not None else source_anchors
-        jac = min(jac, max(_MIN_CHUNK, _pow2_ceil(rows)))
     return dataclasses.replace(cfg, jac_row_chunk=int(jac), sdf_chunk_size=int(sdf))
-
-
-def _pow2_ceil(x: int) -> int:
-    return 1 << max(0, int(math.ceil(math.log2(max(x, 1)))))
 
 
 # --------------------------------------------------------------------------- memory probes

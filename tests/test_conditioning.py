@@ -85,3 +85,16 @@ def test_tangent_map_matches_the_conjugated_perturbation():
         T = norm.from_normalized(Tn)
         right = T @ np.asarray(exp(jnp.asarray(norm.tangent_map(dof) @ d)), np.float64)
         np.testing.assert_allclose(left, right, atol=1e-10)
+
+
+def test_pair_sizes_share_a_class_for_similar_sizes_only():
+    assert cond.pair_sizes(40256, 30379) == (49152, 49152)  # within 2x: the larger's class
+    assert cond.pair_sizes(15190, 20126) == (24576, 24576)
+    assert cond.pair_sizes(3000, 3000) == (cond.bucket_size(3000),) * 2
+    assert cond.pair_sizes(40000, 9000) == (49152, 12288)  # over 2x apart: each its own
+    t, s, _ = syn.make_pair("asymmetric", 1000, seed=0)
+    tn, tm, sn, sm = cond.pad_pair(t, s.subset(np.arange(700)))
+    assert tn.means.shape[0] == sn.means.shape[0] == cond.bucket_size(1000)
+    assert int(np.sum(np.asarray(sm))) == 700 and int(np.sum(np.asarray(tm))) == 1000
+    pts = np.zeros((5, 3))
+    assert cond.pad_pair(t, pts)[2] is pts and cond.pad_pair(t, pts)[3] is None

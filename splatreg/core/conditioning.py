@@ -28,7 +28,8 @@ import numpy as np
 from splatreg.core.types import Frame, Gaussians
 
 __all__ = ["Normalizer", "Conditioned", "condition_pair", "make_normalizer", "target_frame",
-           "source_centroid", "bucket_size", "pad_gaussians", "pad_cloud", "pad_host"]
+           "source_centroid", "bucket_size", "pair_sizes", "pad_gaussians", "pad_cloud", "pad_pair",
+           "pad_host"]
 
 # info keys holding lengths (in the normalised frame while the solve runs) and poses
 _LENGTH_KEYS = frozenset({"rmse", "score", "runner_up_score", "hypothesis_scores", "voxel",
@@ -125,12 +126,31 @@ def condition_pair(target, source, frame=None) -> Conditioned:
     return Conditioned(norm, tn, normalize(source, norm.c_s, L))
 
 
-def pad_cloud(x):
-    """A normalised cloud bucket-padded for the solve: ``(padded, mask)`` for a Gaussians,
-    ``(x, None)`` otherwise."""
+def pad_cloud(x, size: int | None = None):
+    """A normalised cloud bucket-padded for the solve: ``(padded, mask)`` for a Gaussians (to
+    ``size`` rows, default :func:`bucket_size`), ``(x, None)`` otherwise."""
     if isinstance(x, Gaussians):
-        return pad_gaussians(x, bucket_size(len(x)))
+        return pad_gaussians(x, bucket_size(len(x)) if size is None else size)
     return x, None
+
+
+def pair_sizes(n_target: int, n_source: int) -> tuple[int, int]:
+    """Padded row counts of a pair: one shared size class (the larger cloud's) when the sizes
+    are within 2x of each other, so a sequence of similar captures compiles one solve program
+    per class rather than one per pair of classes; each cloud's own class otherwise."""
+    bt, bs = bucket_size(n_target), bucket_size(n_source)
+    if max(n_target, n_source) <= 2 * min(n_target, n_source):
+        return (max(bt, bs),) * 2
+    return bt, bs
+
+
+def pad_pair(target, source):
+    """``(target, target mask, source, source mask)`` padded by :func:`pair_sizes` (a cloud
+    that is not a :class:`Gaussians` passes through with a ``None`` mask)."""
+    if isinstance(target, Gaussians) and isinstance(source, Gaussians):
+        nt, ns = pair_sizes(len(target), len(source))
+        return pad_cloud(target, nt) + pad_cloud(source, ns)
+    return pad_cloud(target) + pad_cloud(source)
 
 
 def _points(x) -> np.ndarray | None:

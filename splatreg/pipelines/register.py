@@ -132,8 +132,11 @@ def _solve(residuals, cp: cond.Conditioned, Tn0, *, transform, backend, max_iter
     is padded already) from ``Tn0``; ``(pose, info)`` in the normalised frame."""
     from splatreg.solvers import solve
 
-    tn, tmask = cond.pad_cloud(cp.target) if tstate is None else (tstate.tn, tstate.tmask)
-    sn, smask = cond.pad_cloud(cp.source)
+    if tstate is None:
+        tn, tmask, sn, smask = cond.pad_pair(cp.target, cp.source)
+    else:  # a target conditioned and padded ahead (Tracker): the source pads on its own
+        tn, tmask = tstate.tn, tstate.tmask
+        sn, smask = cond.pad_cloud(cp.source)
     scaled = [rescale_residual(r, cp.norm) for r in residuals]
     dt = jnp.asarray(tn.means if isinstance(tn, Gaussians) else np.zeros(1, np.float32)).dtype
     # from a cold start the builtin LM first solves on a strided source sample (coarse to fine)
