@@ -90,11 +90,11 @@ def test_tangent_map_matches_the_conjugated_perturbation():
 def test_pair_sizes_share_a_class_for_similar_sizes_only():
     assert cond.pair_sizes(40256, 30379) == (49152, 49152)  # within 2x: the larger's class
     assert cond.pair_sizes(15190, 20126) == (24576, 24576)
-    assert cond.pair_sizes(3000, 3000) == (cond.bucket_size(3000),) * 2
     assert cond.pair_sizes(40000, 9000) == (49152, 12288)  # over 2x apart: each its own
-    t, s, _ = syn.make_pair("asymmetric", 1000, seed=0)
-    tn, tm, sn, sm = cond.pad_pair(t, s.subset(np.arange(700)))
-    assert tn.means.shape[0] == sn.means.shape[0] == cond.bucket_size(1000)
-    assert int(np.sum(np.asarray(sm))) == 700 and int(np.sum(np.asarray(tm))) == 1000
+    assert cond.pair_sizes(3000, 2500) == (3072, 3072) and cond.pair_sizes(1000, 700) == (1024, 768)
+    t, s, _ = syn.make_pair("asymmetric", 20000, seed=0)
+    tn, tm, sn, sm = cond.pad_pair(t, s.subset(np.arange(17000)))
+    assert tn.means.shape[0] == sn.means.shape[0] == cond.bucket_size(20000)
+    assert int(np.sum(np.asarray(sm))) == 17000 and int(np.sum(np.asarray(tm))) == 20000
     pts = np.zeros((5, 3))
     assert cond.pad_pair(t, pts)[2] is pts and cond.pad_pair(t, pts)[3] is None
