@@ -131,18 +131,22 @@ def bunny_pair(target_name: str, source_name: str):
     """``(target Gaussians, source Gaussians, T_gt source -> target)``."""
     import warnings
 
-    from splatreg.core.types import Gaussians
-
     poses = bunny_poses()
     out = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # plyfile's empty range_grid cells
         for name in (target_name, source_name):
-            p = _bunny_points(name)
-            n = len(p)
-            out.append(Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
-                                 np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32)))
+            out.append(scan_gaussians(_bunny_points(name)))
     return out[0], out[1], np.linalg.inv(poses[target_name]) @ poses[source_name]
+
+
+def scan_gaussians(p):
+    """A range scan's points as isotropic 0.5 mm Gaussians (the real-scan benches' splat)."""
+    from splatreg.core.types import Gaussians
+
+    n = len(p)
+    return Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                     np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
 
 
 def write_json(path: Path, result) -> None:

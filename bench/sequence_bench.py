@@ -48,14 +48,6 @@ def pairs() -> list:
         [(a, b, 3) for a, b in ring[:3]]
 
 
-def _gaussians(p):
-    from splatreg.core.types import Gaussians
-
-    n = len(p)
-    return Gaussians(p, np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
-                     np.full((n, 3), 5e-4, np.float32), np.zeros(n, np.float32))
-
-
 def child(method: str) -> dict:
     import warnings
 
@@ -79,7 +71,7 @@ def child(method: str) -> dict:
         if method == "open3d p2plane":
             T, converged = C.o3d_icp(tp, sp, T0, plane=True, max_dist=0.01)[0], True
         else:
-            r = splatreg.register(_gaussians(tp), _gaussians(sp), init=T0)
+            r = splatreg.register(C.scan_gaussians(tp), C.scan_gaussians(sp), init=T0)
             T, converged = r.T, r.converged
         err = C.errors(T, T_gt)
         rows.append({"pair": name, "n": (len(tp), len(sp)), "s": time.perf_counter() - t0,
