@@ -18,6 +18,8 @@ jax.config.update("jax_enable_x64", True)
 # hit is the same executable. SPLATREG_TEST_JAX_CACHE overrides the folder; "off" disables it.
 _JAX_CACHE = os.environ.get("SPLATREG_TEST_JAX_CACHE") or str(
     Path(tempfile.gettempdir()) / f"splatreg-test-jax-cache-{os.getuid()}")
+# splatreg's stored traced programs (splatreg/program_store.py) go under the same folder.
+os.environ["SPLATREG_CACHE_DIR"] = _JAX_CACHE
 if _JAX_CACHE != "off":
     os.environ["SPLATREG_TEST_JAX_CACHE"] = _JAX_CACHE
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE  # subprocesses inherit it

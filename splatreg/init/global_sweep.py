@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import math
 import time
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -64,6 +63,7 @@ from jax import lax
 from splatreg.core import lie
 from splatreg.core.types import Gaussians, validate_gaussians
 from splatreg.core.validation import check_option, host_points
+from splatreg.program_store import stored_program
 
 __all__ = ["global_align", "kabsch_umeyama", "super_fibonacci_quaternions"]
 
@@ -320,8 +320,7 @@ def _distinct_best(R, score, n: int, cos_gap):
     return lax.scan(pick, jnp.ones(score.shape, bool), None, length=n)[1]
 
 
-@partial(jax.jit, static_argnames=("n_coarse", "grid", "k_nn", "icp_iters", "refine_iters",
-                                   "n_refine"))
+@stored_program(name="splatreg.init.global_sweep._sweep")
 def _sweep(tgt, src, quats, trim, cos_gap, tau_factor, eps, scale_dof, *, n_coarse, grid, k_nn,
            icp_iters, refine_iters, n_refine):
     """The compiled sweep on normalised samples ``tgt``, ``src`` (``(S, 3)`` each); every float

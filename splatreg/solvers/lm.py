@@ -60,6 +60,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.core.types import validate_transform
+from splatreg.program_store import stored_program
 from splatreg.solvers.base import (
     DenseSolver, Evaluation, NormalEquations, Objective, Solver, evaluate,
     prepare_objective, prepared_dtype, tangent_scale,
@@ -330,7 +331,7 @@ def _fine_seeds(objective: Objective, warm, stride: int) -> tuple:
     return tuple(out)
 
 
-@eqx.filter_jit
+@stored_program(name="splatreg.solvers.lm._run_compiled")
 def _run_compiled(objective, T0, params, max_iters, solver, stride):
     if stride > 1:
         res, coarse = lm_solve_coarse_to_fine(objective, T0, params, max_iters=max_iters,
