@@ -90,6 +90,8 @@ def test_tangent_map_matches_the_conjugated_perturbation():
 def test_pair_sizes_share_a_class_for_similar_sizes_only():
     assert cond.pair_sizes(40256, 30379) == (49152, 49152)  # within 2x: the larger's class
     assert cond.pair_sizes(15190, 20126) == (24576, 24576)
+    assert cond.pair_sizes(10127, 13417) == (16384, 16384)  # both 8,192+
+    assert cond.pair_sizes(8000, 9000) == (8192, 12288)  # one under 8,192: each its own
     assert cond.pair_sizes(40000, 9000) == (49152, 12288)  # over 2x apart: each its own
     assert cond.pair_sizes(3000, 2500) == (3072, 3072) and cond.pair_sizes(1000, 700) == (1024, 768)
     t, s, _ = syn.make_pair("asymmetric", 20000, seed=0)

@@ -134,12 +134,12 @@ def pad_cloud(x, size: int | None = None):
     return x, None
 
 
-_SHARED_FROM = 12288  # pair_sizes shares a class when both clouds hold at least this many rows
+_SHARED_FROM = 8192  # pair_sizes shares a class when both clouds hold at least this many rows
 
 
 def pair_sizes(n_target: int, n_source: int) -> tuple[int, int]:
     """Padded row counts of a pair: one shared size class (the larger cloud's) when both hold
-    at least 12,288 rows and their sizes are within 2x of each other, so a sequence of similar
+    at least 8,192 rows and their sizes are within 2x of each other, so a sequence of similar
     captures compiles one solve program per class rather than one per pair of classes; each
     cloud's own class otherwise (small pairs compile quickly and pay the padding per call)."""
     bt, bs = bucket_size(n_target), bucket_size(n_source)
