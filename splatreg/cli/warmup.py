@@ -7,7 +7,8 @@ folder: ``splatreg demo --n N --transform X`` (the pair written, read back, regi
 merged) and then ``splatreg align`` on that pair. Their output is discarded; warmup prints one
 progress line per case on stderr and a summary (programs built, loaded from the cache, written
 to it) on stdout. A later process that runs the same commands on clouds in the same size
-buckets loads these programs instead of compiling them (tracing and lowering still run).
+buckets loads these programs instead of compiling them; the solve and sweep programs it also
+loads already traced (:mod:`splatreg.program_store`), the small ones it still traces.
 """
 
 from __future__ import annotations
