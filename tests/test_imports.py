@@ -51,7 +51,8 @@ def test_layers_import_downwards_only():
 
     layer = {"core": 0, "search": 0, "geometry": 0, "render": 0, "synthetic": 0,
              "residuals": 1, "solvers": 1, "quality": 1, "testing": 1, "init": 2,
-             "pipelines": 3, "io": 4, "cli": 4, "functional": 4, "compile_cache": 0}
+             "pipelines": 3, "io": 4, "cli": 4, "functional": 4, "compile_cache": 0,
+             "program_store": 0}
     root = Path(splatreg.__file__).parent
     bad = []
     for f in root.rglob("*.py"):
