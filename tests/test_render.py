@@ -12,7 +12,8 @@ from scipy.spatial.transform import Rotation
 import splatreg
 from splatreg.core.lie import retract, se3_exp
 from splatreg.core.types import Gaussians
-from splatreg.render import capacity_bucket, count_overlaps, render, render_gaussians
+from splatreg.render import (capacity_bucket, count_overlaps, overlap_capacity, render,
+                             render_gaussians)
 from splatreg.geometry.sh import eval_sh
 
 W, H = 24, 20  # not a multiple of the tile: exercises padding / cropping
@@ -208,6 +209,19 @@ def test_capacity_drops_the_farthest_overlaps(scene, cam):
     assert int(cut["info"]["n_dropped"]) == n_far
     rgb, _, _ = _ref_of(scene.subset(rest), T, K)
     np.testing.assert_allclose(cut["rgb"], rgb, atol=1e-9)
+
+
+def test_overlap_capacity_is_the_bucket_of_the_largest_count(scene, cam):
+    T, K = cam
+    parts = (scene, scene.subset(np.arange(4)))  # two views: the scene and a part of it
+    views = [(g.means, g.quats, g.scales, g.opacities, T, g.log_scales) for g in parts]
+    counts = [count_overlaps(*v[:5], K, W, H, log_scales=v[5]) for v in views]
+    assert counts[0] > counts[1] > 0
+    assert overlap_capacity(views, K, W, H) == capacity_bucket(2 * counts[0])
+    # a margin past the smallest bucket: the capacity follows the larger count and the margin
+    big = overlap_capacity(views[::-1], K, W, H, margin=400)
+    assert big == capacity_bucket(400 * counts[0]) > capacity_bucket(400 * counts[1])
+    assert overlap_capacity(views[1:], K, W, H, margin=400) == capacity_bucket(400 * counts[1])
 
 
 def test_counts_cover_every_contributing_gaussian(scene, cam):

@@ -127,8 +127,12 @@ def localize_camera(splat, frame, init_T_WC, *, iters=150, lr=0.01, refold_every
     arrays = _render_arrays(splat, dt)
     height, width = rgb.shape[:2]
     d = _view_depth(splat, T0, K, width, height)
-    cap = capacity if capacity is not None else _capacity(arrays, splat.log_scales, T0, K,
-                                                         width, height, d)
+    if capacity is None:
+        from splatreg.render import overlap_capacity
+
+        view = (*arrays[:4], jnp.asarray(T0, dt), splat.log_scales)
+        capacity = overlap_capacity([view], jnp.asarray(K, dt), width, height, near=1e-3 * d)
+    cap = capacity
     sh = _sh_degree(sh_degree, arrays[4])
     hist, steps, T_best, loss_best = _adam_kernel(
         arrays, jnp.asarray(T0, dt), jnp.asarray(rgb, dt), jnp.asarray(mask, dt),
@@ -181,15 +185,6 @@ def _sh_degree(sh_degree, colors):
     if sh_degree is not None and sh_degree > have:
         raise ValueError(f"sh_degree: {sh_degree} exceeds the colours' SH degree {have}")
     return sh_degree
-
-
-def _capacity(arrays, log_scales, T0, K, width, height, d) -> int:
-    from splatreg.render import capacity_bucket, count_overlaps
-
-    dt = arrays[0].dtype
-    n = count_overlaps(*arrays[:4], jnp.asarray(T0, dt), jnp.asarray(K, dt), width, height,
-                       near=1e-3 * d, log_scales=bool(log_scales))
-    return capacity_bucket(2 * int(n))
 
 
 def _pixel_loss(r, k):

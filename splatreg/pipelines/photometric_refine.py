@@ -201,12 +201,10 @@ def _normalize(target, source):
 
 def _capacity_for(tn, sn, Tn, cams, K, near, width, height) -> int:
     """Overlap capacity (2x the most overlaps) for the target and for the source at ``Tn``."""
-    from splatreg.render import capacity_bucket, count_overlaps
+    from splatreg.render import overlap_capacity
 
     dt = jnp.asarray(sn.means).dtype
     src_cams = np.asarray(source_cameras(jnp.asarray(Tn), jnp.asarray(cams)))
-    counts = [count_overlaps(g.means, g.quats, g.scales, jnp.reshape(g.opacities, (-1,)),
-                             jnp.asarray(C, dt), jnp.asarray(K, dt), width, height, near=near,
-                             log_scales=bool(g.log_scales))
-              for g, C in ((tn, cams), (sn, src_cams))]
-    return capacity_bucket(2 * max(counts))
+    views = [(g.means, g.quats, g.scales, g.opacities, jnp.asarray(C, dt), g.log_scales)
+             for g, C in ((tn, cams), (sn, src_cams))]
+    return overlap_capacity(views, jnp.asarray(K, dt), width, height, near=near)

@@ -187,13 +187,12 @@ def _scene(target, sources):
 
 def _capacity(scenes, cams, K, width, height) -> int:
     """One overlap capacity for every render of the picture (so they share one program)."""
-    from splatreg.render import capacity_bucket, count_overlaps
+    from splatreg.render import overlap_capacity
 
     dt = scenes[0]["dtype"]
-    n = max(count_overlaps(sc["means"], sc["quats"], sc["scales"], sc["opac"],
-                           jnp.asarray(np.stack(cams), dt), jnp.asarray(K, dt), width, height)
-            for sc in scenes)
-    return capacity_bucket(int(n))
+    views = [(sc["means"], sc["quats"], sc["scales"], sc["opac"], jnp.asarray(np.stack(cams), dt),
+              False) for sc in scenes]
+    return overlap_capacity(views, jnp.asarray(K, dt), width, height, margin=1)
 
 
 def _panels(sc, cam, K, width, height, bg, capacity):

@@ -13,12 +13,12 @@ to :func:`splatreg.render.render`. :mod:`splatreg.functional` re-exports the pla
 import sys
 import types
 
-from splatreg.render.api import count_overlaps, render, render_gaussians
+from splatreg.render.api import count_overlaps, overlap_capacity, render, render_gaussians
 from splatreg.render.projection import Projected, project_gaussians, splat_colors, world_to_camera
 from splatreg.render.rasterize import bin_gaussians, capacity_bucket, rasterize
 
 __all__ = [
-    "render", "render_gaussians", "count_overlaps", "capacity_bucket", "Projected",
+    "render", "render_gaussians", "count_overlaps", "overlap_capacity", "capacity_bucket", "Projected",
     "project_gaussians", "splat_colors", "world_to_camera", "rasterize", "bin_gaussians",
 ]
 

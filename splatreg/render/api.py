@@ -120,6 +120,17 @@ def count_overlaps(means, quats, scales, opacities, T_WC, K, width, height, *, t
                              log_scales=bool(log_scales), opacity_is_logit=bool(opacity_is_logit)))
 
 
+def overlap_capacity(views, K, width, height, *, near=0.01, margin: int = 2) -> int:
+    """A ``capacity`` for every render of ``views``: :func:`capacity_bucket` of ``margin`` x the
+    most overlaps :func:`count_overlaps` finds in any of them (one capacity, so the renders
+    share one compiled program; the margin leaves room for poses still to move). Each view is
+    ``(means, quats, scales, opacities, T_WC, log_scales)``; eager only."""
+    n = max(count_overlaps(means, quats, scales, jnp.reshape(opac, (-1,)), T_WC, K, width,
+                           height, near=near, log_scales=bool(log_scales))
+            for means, quats, scales, opac, T_WC, log_scales in views)
+    return capacity_bucket(int(margin) * int(n))
+
+
 def _project_all(means, quats, scales, opacities, T_WC, K, near, eps2d, alpha_min, *, width,
                  height, log_scales, opacity_is_logit):
     """``(poses (B, 4, 4), Projected with a leading camera axis)``."""

@@ -195,9 +195,7 @@ class Photometric(PreparedResidual):
         cams, K, near = cast(cams), cast(K), cast(near)
         cap = self.capacity
         if cap is None and self.render_fn is None:
-            cap = _capacity(target, cams, K, self.width, self.height, near)
-            cap = max(cap, _capacity(source, cams, K, self.width, self.height, near, center=True,
-                                     target=target))
+            cap = _capacity(target, source, cams, K, self.width, self.height, near)
         out = self._render(target, cams, K, near, cap, dtype)
         return PhotometricState(cams, K, out["rgb"], out["alpha"], src,
                                 jnp.zeros((), dtype), near, bool(source.log_scales), cap)
@@ -310,18 +308,17 @@ def center_radius(g):
     return c, (r if r > 0 else 1.0)
 
 
-def _capacity(g, cams, K, width, height, near, *, center=False, target=None) -> int:
-    """Overlap capacity (2x the most overlaps over the cameras) for rendering ``g``; with
-    ``center`` ``g`` is first moved onto the target's centroid (the source before the solve)."""
-    from splatreg.render import capacity_bucket, count_overlaps
+def _capacity(target, source, cams, K, width, height, near) -> int:
+    """Overlap capacity (2x the most overlaps over the cameras) for rendering the target and
+    the source moved onto the target's centroid (where the solve starts)."""
+    from splatreg.render import overlap_capacity
 
-    means = jnp.asarray(g.means)
-    if center:
-        shift = center_radius(target)[0] - center_radius(g)[0]
-        means = means + jnp.asarray(shift, means.dtype)
-    n = count_overlaps(means, g.quats, g.scales, jnp.reshape(g.opacities, (-1,)), cams, K,
-                       width, height, near=near, log_scales=bool(g.log_scales))
-    return capacity_bucket(2 * int(n))
+    means = jnp.asarray(source.means)
+    moved = means + jnp.asarray(center_radius(target)[0] - center_radius(source)[0], means.dtype)
+    views = [(target.means, target.quats, target.scales, target.opacities, cams,
+              target.log_scales),
+             (moved, source.quats, source.scales, source.opacities, cams, source.log_scales)]
+    return overlap_capacity(views, K, width, height, near=near)
 
 
 def _check_pos(v, name, allow_none=False):
