@@ -29,7 +29,8 @@ The folder (:func:`program_folder`) is ``<cache root>/programs``, the cache root
 :func:`splatreg.compile_cache.cache_root`: ``SPLATREG_CACHE_DIR`` moves it or (``off``)
 switches the store off with the compilation cache. Files are pickles of the output structure
 and the serialized program; the folder belongs to the user like the rest of their cache, and
-deleting it is always safe.
+deleting it is always safe. Its size is bounded (:data:`MAX_BYTES`, least recently used files
+dropped first, see :func:`trim`).
 """
 
 from __future__ import annotations
@@ -53,11 +54,13 @@ import numpy as np
 
 from splatreg import compile_cache
 
-__all__ = ["FORMAT", "StoredProgram", "stored_program", "program_folder", "program_key",
-           "code_fingerprint", "describe_static"]
+__all__ = ["FORMAT", "MAX_BYTES", "StoredProgram", "stored_program", "program_folder",
+           "program_key", "code_fingerprint", "describe_static", "trim"]
 
 #: version of the file layout; part of every key
 FORMAT = 1
+#: the folder's size bound: a write that passes it deletes the least recently used files
+MAX_BYTES = 256 << 20
 _SUFFIX = ".program"
 _LIBRARIES = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "jaxopt", "numpy")
 _log = logging.getLogger(__name__)
@@ -218,6 +221,7 @@ class StoredProgram:
             if fmt != FORMAT or stored_key != key:
                 raise ValueError("format or key mismatch")
             exported = jax.export.deserialize(bytearray(blob))
+            os.utime(path)  # recently used: the size bound keeps it
         except FileNotFoundError:
             return None
         except Exception as e:  # noqa: BLE001 - any unreadable file is rebuilt
@@ -246,6 +250,7 @@ class StoredProgram:
             _log.info("%s: program not stored (%s: %s)", self._name, type(e).__name__, e)
             return None
         _write(folder / (key + _SUFFIX), pickle.dumps((FORMAT, key, box["tree"], bytes(blob))))
+        trim(folder)
         return _Loaded(_runner(exported, self._fn.__name__), box["tree"])
 
 
@@ -286,6 +291,29 @@ def _write(path: Path, data: bytes) -> None:
             raise
     except OSError as e:
         _log.warning("could not store program %s (%s)", path.name, e)
+
+
+def trim(folder: Path, max_bytes: int = MAX_BYTES) -> None:
+    """Delete the least recently used program files (oldest modification time: a load
+    touches its file) until the folder holds at most ``max_bytes``. A file another process
+    deletes first, or one it is reading, is no error: a missing file is rebuilt on its next
+    use."""
+    files = []
+    for path in folder.glob("*" + _SUFFIX):
+        try:
+            st = path.stat()
+        except OSError:
+            continue
+        files.append((st.st_mtime, st.st_size, path))
+    total = sum(size for _, size, _ in files)
+    for _, size, path in sorted(files, key=lambda f: f[0]):
+        if total <= max_bytes:
+            break
+        try:
+            path.unlink()
+        except OSError:
+            pass
+        total -= size
 
 
 def stored_program(fn: Callable | None = None, *, name: str | None = None):

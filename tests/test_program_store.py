@@ -154,3 +154,25 @@ def test_key_is_the_same_in_another_process():
     assert out.stdout.strip() == ps.program_key("n", tree, leaves)
     other = jax.tree_util.tree_flatten(((jnp.ones((4, 3), jnp.float32), ICP(), 8), {"k": 2}))
     assert ps.program_key("n", other[1], other[0]) != ps.program_key("n", tree, leaves)
+
+
+def test_trim_drops_the_least_recently_used_files(tmp_path):
+    for i, name in enumerate("abcd"):
+        path = tmp_path / (name + ps._SUFFIX)
+        path.write_bytes(b"x" * 100)
+        os.utime(path, (1000 + i, 1000 + i))  # a oldest ... d newest
+    (tmp_path / "notes.txt").write_bytes(b"y" * 1000)  # not a program file: left alone
+    ps.trim(tmp_path, max_bytes=250)
+    assert _files(tmp_path) == ["c" + ps._SUFFIX, "d" + ps._SUFFIX]
+    assert (tmp_path / "notes.txt").exists()
+    ps.trim(tmp_path, max_bytes=1000)  # under the bound: nothing goes
+    assert len(_files(tmp_path)) == 2
+
+
+def test_a_load_marks_the_file_as_recently_used(store_dir):
+    x, cfg = _args()
+    ps.StoredProgram(_f, name="test._f")(x, cfg, offset=1)
+    (path,) = store_dir.glob("*" + ps._SUFFIX)
+    os.utime(path, (1000, 1000))
+    ps.StoredProgram(_f, name="test._f")(x, cfg, offset=1)
+    assert path.stat().st_mtime > 1000
