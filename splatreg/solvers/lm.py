@@ -79,6 +79,10 @@ __all__ = [
 _REJECTED_XTOL_MULT = 100.0  # a rejected step this small (x xtol) also ends the solve
 _XTOL = 1e-6  # default step tolerance (scaled), at least 100 eps of the dtype
 _WARM_LAMBDA = 1e-4  # default initial damping, and a later stage's (it starts at an optimum)
+# Damping floor. With Marquardt's diag(H) scaling a damping of 1e-6 already changes a step by
+# about 1e-6 of itself; a lower floor only adds rejected iterations (one per factor of 10) when
+# a step fails after a run of accepted ones.
+_LAMBDA_MIN = 1e-6
 
 
 class LMParams(NamedTuple):
@@ -94,7 +98,7 @@ class LMParams(NamedTuple):
 
 
 def lm_params(dtype=jnp.float32, *, xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=_WARM_LAMBDA,
-              lambda_factor=10.0, lambda_min=1e-12, lambda_max=1e12) -> LMParams:
+              lambda_factor=10.0, lambda_min=_LAMBDA_MIN, lambda_max=1e12) -> LMParams:
     """Build :class:`LMParams` in ``dtype``. ``xtol`` is floored at ``10 * eps`` and ``ftol`` at
     ``2 * eps`` of the dtype (a float32 solve cannot resolve finer steps or relative decreases).
     ``xtol=None``: ``max(1e-6, 100 eps)``, i.e. ``1e-6`` in float64 and ``1.2e-5`` in float32,
