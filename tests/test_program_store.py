@@ -107,6 +107,14 @@ def test_unreadable_file_is_rebuilt(store_dir, caplog):
     assert not list(store_dir.glob(".tmp-*"))
 
 
+def test_trim_leaves_files_being_written(tmp_path):
+    part = tmp_path / ".tmp-abc.part"
+    part.write_bytes(b"x" * 500)
+    (tmp_path / ("a" + ps._SUFFIX)).write_bytes(b"x" * 100)
+    ps.trim(tmp_path, max_bytes=0)
+    assert part.exists() and _files(tmp_path) == []
+
+
 def test_off_unkeyable_and_traced_calls_run_plain(store_dir, monkeypatch):
     x, cfg = _args()
     prog = ps.StoredProgram(_f, name="test._f")
