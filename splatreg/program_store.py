@@ -221,22 +221,26 @@ class StoredProgram:
             if fmt != FORMAT or stored_key != key:
                 raise ValueError("format or key mismatch")
             exported = jax.export.deserialize(bytearray(blob))
-            os.utime(path)  # recently used: the size bound keeps it
         except FileNotFoundError:
             return None
         except Exception as e:  # noqa: BLE001 - any unreadable file is rebuilt
             _log.warning("%s: unreadable stored program %s (%s); rebuilding it", self._name,
                          path.name, e)
             return None
+        try:
+            os.utime(path)  # recently used: the size bound keeps it
+        except OSError:
+            pass
         return _Loaded(_runner(exported, self._fn.__name__), out_tree)
 
     def _export(self, folder: Path, key: str, treedef, leaves) -> _Loaded | None:
         is_array = [eqx.is_array(leaf) for leaf in leaves]
+        static = [None if dyn else leaf for dyn, leaf in zip(is_array, leaves)]  # no arrays kept
         box = {}
 
         def flat(*arrays):
             it = iter(arrays)
-            full = [next(it) if dyn else leaf for dyn, leaf in zip(is_array, leaves)]
+            full = [next(it) if dyn else leaf for dyn, leaf in zip(is_array, static)]
             args, kwargs = jax.tree_util.tree_unflatten(treedef, full)
             out, box["tree"] = jax.tree_util.tree_flatten(self._fn(*args, **kwargs))
             return out
