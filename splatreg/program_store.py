@@ -54,7 +54,7 @@ import numpy as np
 
 from splatreg import compile_cache
 
-__all__ = ["FORMAT", "MAX_BYTES", "StoredProgram", "stored_program", "program_folder",
+__all__ = ["FORMAT", "MAX_BYTES", "StoredProgram", "Unkeyable", "stored_program", "program_folder",
            "program_key", "code_fingerprint", "describe_static", "trim"]
 
 #: version of the file layout; part of every key
