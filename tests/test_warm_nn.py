@@ -205,9 +205,9 @@ def test_greedy_coarse_stage_reaches_the_exact_coarse_pose(monkeypatch):
 
 
 @pytest.mark.parametrize("n_far", [3, 40, 100, 180])
-def test_every_brute_buffer_size_is_exact(n_far):
-    """Tier 3 compacts its rows into the smallest buffer that holds them (16, 64, 128 or the
-    full one): each size answers exactly."""
+def test_every_brute_chunk_count_is_exact(n_far):
+    """The brute-force tier takes its rows 16 at a time: one chunk or several, each answers
+    exactly."""
     tp, mask, index, g, sp, T = _setup()
     q = lie.act(T, sp)
     prev, _ = nearest(index, q)
@@ -298,7 +298,7 @@ def test_nearest_within_certified_rows_are_exact(dtype):
 @pytest.fixture(scope="module")
 def box_case():
     """A 12k-anchor target with 16-anchor lists (no tier 2) and the warm search with the box
-    tier, compiled once for every buffer size's case."""
+    tier, compiled once for every chunk count's case."""
     from splatreg.search.index import nearest_within
 
     target, _, _ = make_pair("asymmetric", 12000, rotation_deg=10.0, noise=0.002, seed=3)
@@ -315,9 +315,8 @@ def box_case():
 
 
 @pytest.mark.parametrize("n_bad", [20, 150, 400, 700])
-def test_every_box_buffer_size_is_exact(box_case, n_bad):
-    """Tier 3 (the box search) in each of its buffers (64, 256, 512 or the tier-2 buffer's
-    rows), with 16-anchor lists (no tier 2): rows started a few anchors away fail tier 1 and
+def test_every_box_chunk_count_is_exact(box_case, n_bad):
+    """Tier 3 (the box search), 64 rows at a time (one chunk to eleven), with 16-anchor lists (no tier 2): rows started a few anchors away fail tier 1 and
     are answered by the box search, exactly; far rows among them go on to the brute force."""
     tp, mask, index, g, search, within = box_case
     rng = np.random.default_rng(n_bad)

@@ -242,7 +242,9 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, 
     from ``prev`` over ``hop`` (``box``: its box tier, :func:`splatreg.search.index.nearest_within`
     over the same index). ``prev`` ``None`` (a first search): from ``entry(q)`` starts
     (:func:`splatreg.search.index.cell_anchor`: near the surface most rows then certify in a
-    few hops, far from it the buffers overflow into ``search``), else the exact ``search``."""
+    few hops, far from it the buffers overflow into ``search``), else the exact ``search``;
+    rows of ``prev`` at ``-1`` (no start) likewise (only when some row has none). ``hops``: an
+    int or traced."""
     from splatreg.search.warm import first_nearest, warm_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
@@ -250,6 +252,11 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, 
         if entry is None:
             return first_nearest(search, q)
         prev, hops = entry(q), max(hops, _ENTRY_HOPS)
+    elif entry is not None:  # rows without a start (-1) start from entry(q), as above
+        no_start = jnp.any(prev < 0)
+        prev = jax.lax.cond(no_start, lambda p: jnp.where(p >= 0, p, entry(q)), lambda p: p,
+                            jnp.asarray(prev, jnp.int32))
+        hops = jnp.where(no_start, jnp.maximum(hops, _ENTRY_HOPS), hops)
     return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond, box=box)
 
 

@@ -20,12 +20,13 @@ times (each hop from the best so far; the certificate uses the last centre); (2)
 ones, compacted into a buffer of ``Q / 16`` rows, test the whole list of their best when it is
 longer than ``HOP_K`` (``k`` anchors: a larger certified radius; ``max(1, hops - 1)`` hops);
 (3) with a ``box`` search (:func:`splatreg.search.index.nearest_within`), what is still
-uncertified, compacted into 64, 256, 512 or ``Q / 16`` rows, tests the anchors of the grid
-cells within its best distance so far (a box of at most 4 cells a side and 256 anchors,
-certified by its walls);
-(4) the rest (queries far from every anchor, dense boxes), compacted into 16, 64 or 128 rows
-when they fit, else ``max(16, 2^22 / M)`` rows (``M`` anchors), is compared with every anchor
-(brute force), or, when more remain, goes through the exact ``search``. When tier 1 leaves
+uncertified, compacted and taken 64 rows at a time, tests the anchors of the grid cells within
+its best distance so far (a box of at most 4 cells a side and 256 anchors, certified by its
+walls);
+(4) the rest (queries far from every anchor, dense boxes), when at most ``max(16, 2^22 / M)``
+rows remain (``M`` anchors), is compared with every anchor 16 rows at a time (brute force), or,
+when more remain, goes through the exact ``search``. Tiers 3 and 4 loop over fixed-size
+chunks, so each is one compiled copy whose trip count follows the number of rows. When tier 1 leaves
 more rows than the tier-2 buffer holds (a first iteration, a large step, or a partial
 overlap's rows off the target surface), those rows alone go through ``search``. Either way
 ``search`` runs on the uncertified rows only, ``Q / 16`` at a time (one compiled search shape
@@ -52,9 +53,9 @@ __all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "g
 
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
 _CAP_B = 16  # tier-2 buffer: Q / 16 rows
-_BRUTE = 1 << 22  # brute-force tier: up to this many query-anchor distances per call
-_BRUTE_SMALL = (16, 64, 128)  # ... in the smallest of these buffers (rows) that holds them
-_BOX_SIZES = (64, 256, 512, 1 << 30)  # box tier buffers (rows; the last: the tier-2 buffer)
+_BRUTE = 1 << 22  # brute-force tier: runs when (rows left) x (anchors) is at most this
+_BRUTE_CHUNK = 16  # brute-force tier: rows per loop step
+_BOX_CHUNK = 64  # box tier: rows per loop step
 _MARGIN = 64  # certificate margin, in units of the dtype's epsilon (relative)
 _ENTRY = 256  # greedy search without a start: the nearest of this many strided anchors
 
@@ -123,6 +124,19 @@ def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
     return best, db2, ok
 
 
+def _hops(g: HopGraph, lists, radius, q, start, n, beyond=None):
+    """``n`` hops of :func:`_hop` (``n >= 1``, an int or traced), each from the best so far:
+    the last hop's ``(idx, d2, ok)``."""
+    out = _hop(g, lists, radius, q, start, beyond)
+    if isinstance(n, int) and n <= 1:
+        return out
+    return lax.fori_loop(1, n, lambda _, c: _hop(g, lists, radius, q, c[0], beyond), out)
+
+
+def _at_least_one(n):
+    return max(1, n) if isinstance(n, int) else jnp.maximum(1, n)
+
+
 def _d2_all(points, q):
     """``(Q, M)`` squared distances of queries ``q`` to every anchor of a :class:`HopGraph`
     (``inf`` at masked ones: they are parked at ``+inf``)."""
@@ -154,8 +168,8 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
 
     ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
     (:func:`hop_graph`), ``prev (Q,)`` start anchors (the previous answers; ``-1`` = none),
-    ``hops`` tier-1 hops (static). ``beyond`` (a distance, for callers that reject every pair
-    farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
+    ``hops`` tier-1 hops (``>= 1``; an int or traced). ``beyond`` (a distance, for callers
+    that reject every pair farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
     anchor, also farther than it (certified: every anchor is), instead of its exact one; such
     a caller may pass a ``search`` capped at ``beyond`` (:func:`splatreg.search.index.nearest`).
     ``box(q, bound) -> (idx, dist, ok)`` (optional,
@@ -163,9 +177,8 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     the brute force. Pure, fixed-shape, jit-able (see the module docstring).
     """
     nq = q.shape[0]
-    best = jnp.maximum(prev, 0).astype(jnp.int32)
-    for _ in range(hops):
-        best, d2, ok = _hop(g, g.near, g.r_near, q, best, beyond)
+    best, d2, ok = _hops(g, g.near, g.r_near, q, jnp.maximum(prev, 0).astype(jnp.int32),
+                         _at_least_one(hops), beyond)
     ok = ok & (prev >= 0)
     cap_b = max(1, nq // _CAP_B)
 
@@ -174,8 +187,7 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
         live = jnp.arange(cap_b) < jnp.sum(~ok)
         qb, b2, e2, ok2 = q[rows], best[rows], d2[rows], ok[rows]
         if g.ids.shape[1] > g.near.shape[1]:  # longer lists than tier 1's: a larger radius
-            for _ in range(max(1, hops - 1)):
-                b2, e2, ok2 = _hop(g, g.ids, g.r_ids, qb, b2, beyond)
+            b2, e2, ok2 = _hops(g, g.ids, g.r_ids, qb, b2, _at_least_one(hops - 1), beyond)
         idx, dist = _scatter(best, rows, b2, live), jnp.sqrt(_scatter(d2, rows, e2, live))
         bad = live & ~ok2
         if box is not None:
@@ -211,54 +223,53 @@ def _search_rows(search, q, bad, idx, dist, size: int):
     return lax.fori_loop(0, (n + size - 1) // size, step, (idx, dist))
 
 
-def _in_buffers(bad, sizes, run, none, over):
-    """``run(sub, live)`` on the ``bad`` rows compacted into the smallest of ``sizes``
-    (ascending) that holds them (``sub`` their positions, ``live`` the filled slots; the cost
-    is the buffer's), ``none()`` when there are none, ``over()`` when no buffer holds them."""
+def _in_chunks(bad, size: int, run, carry, limit=None):
+    """``carry = run(sub, live, carry)`` over the ``bad`` rows compacted, ``size`` at a time
+    (``sub`` their positions, ``live`` the filled slots): one compiled copy of ``run``, a trip
+    count that follows the number of rows. ``limit``: run only when at most that many rows
+    are ``bad`` (else ``carry`` is returned unchanged)."""
     n_bad = jnp.sum(bad)
-    branch = jnp.where(n_bad == 0, 0, len(sizes) + 1)
-    for i, size in reversed(list(enumerate(sizes))):
-        branch = jnp.where((n_bad > 0) & (n_bad <= size), i + 1, branch)
+    order = jnp.nonzero(bad, size=bad.shape[0] + size, fill_value=0)[0]
+    trips = (n_bad + size - 1) // size
+    if limit is not None:
+        trips = jnp.where(n_bad <= limit, trips, 0)
 
-    def fill(size):
-        return lambda _: run(jnp.nonzero(bad, size=size, fill_value=0)[0],
-                             jnp.arange(size) < n_bad)
+    def step(i, carry):
+        return run(lax.dynamic_slice(order, (i * size,), (size,)),
+                   i * size + jnp.arange(size) < n_bad, carry)
 
-    return lax.switch(branch, [lambda _: none()] + [fill(s) for s in sizes]
-                      + [lambda _: over()], None)
+    return lax.fori_loop(0, trips, step, carry)
 
 
 def _box_tier(box, q, rows, bound, idx, dist, bad):
     """Tier 3: the ``bad`` rows of the tier-2 buffer (``rows`` of the queries, their best
-    distances so far ``bound``), compacted into the smallest buffer that holds them, through
-    the single-box search ``box``. Returns ``(idx, dist, bad)`` with the rows it certified
-    filled in and cleared from ``bad``."""
-    def run(sub, live):
+    distances so far ``bound``), ``_BOX_CHUNK`` at a time, through the single-box search
+    ``box``. Returns ``(idx, dist, bad)`` with the rows it certified filled in and cleared
+    from ``bad``."""
+    def run(sub, live, carry):
+        idx, dist, bad = carry
         i3, d3, ok3 = box(q[rows[sub]], bound[sub])
         hit = live & ok3
         return (_scatter(idx, rows[sub], i3, hit), _scatter(dist, rows[sub], d3, hit),
                 bad & ~_scatter(jnp.zeros_like(bad), sub, hit, hit))
 
-    sizes = sorted({min(b, bad.shape[0]) for b in _BOX_SIZES})  # the last holds every row
-    unchanged = lambda: (idx, dist, bad)  # noqa: E731
-    return _in_buffers(bad, sizes, run, unchanged, unchanged)
+    return _in_chunks(bad, min(_BOX_CHUNK, bad.shape[0]), run, (idx, dist, bad))
 
 
 def _brute_tier(g: HopGraph, q, rows, idx, dist, bad):
     """Tier 4: the still-uncertified ``bad`` rows of the tier-2 buffer against every anchor,
-    in the smallest buffer that holds them (usually only a few rows need it). Returns
-    ``(idx, dist, bad)``: ``bad`` cleared where it ran, unchanged when no buffer holds the rows
-    (rows of the band just beyond a cap, where no list or box certifies: they go on to the
-    exact search)."""
-    def run(sub, live):
+    ``_BRUTE_CHUNK`` at a time, when at most ``max(16, 2^22 / M)`` remain (usually only a few
+    rows need it). Returns ``(idx, dist, bad)``: ``bad`` cleared where it ran, unchanged when
+    more remain (rows of the band just beyond a cap, where no list or box certifies: they go
+    on to the exact search)."""
+    def run(sub, live, carry):
+        idx, dist, bad = carry
         i3, d3 = _brute(g, q[rows[sub]])
         return (_scatter(idx, rows[sub], i3, live), _scatter(dist, rows[sub], d3, live),
-                jnp.zeros_like(bad))
+                bad & ~_scatter(jnp.zeros_like(bad), sub, live, live))
 
-    cap_c = min(bad.shape[0], max(16, _BRUTE // g.points.shape[0]))
-    sizes = sorted({min(b, cap_c) for b in _BRUTE_SMALL} | {cap_c})
-    unchanged = lambda: (idx, dist, bad)  # noqa: E731
-    return _in_buffers(bad, sizes, run, unchanged, unchanged)
+    cap_c = min(bad.shape[0], max(_BRUTE_CHUNK, _BRUTE // g.points.shape[0]))
+    return _in_chunks(bad, min(_BRUTE_CHUNK, bad.shape[0]), run, (idx, dist, bad), cap_c)
 
 
 def first_nearest(search, q):
@@ -277,7 +288,8 @@ def _entry(g: HopGraph, q):
 def greedy_nearest(g: HopGraph, q, prev=None, *, hops: int = 4):
     """APPROXIMATE nearest anchor of each query: ``(idx int32 (Q,), dist (Q,))``.
 
-    ``hops`` greedy steps over the k-NN lists of ``g`` from ``prev`` (``None`` or ``-1``: from
+    ``hops`` (an int or traced) greedy steps over the k-NN lists of ``g`` from ``prev``
+    (``None`` or ``-1``: from
     the nearest of ``_ENTRY`` strided anchors): tier 1's hops (each moves to the nearest anchor
     of the current one's list, which holds its centre, so the distance never grows) without the
     certificate. No exact fallback: an answer may be a local minimum of the distance over the
@@ -290,6 +302,5 @@ def greedy_nearest(g: HopGraph, q, prev=None, *, hops: int = 4):
     else:  # the entry scan only when some row has no start (never inside an LM loop)
         best = lax.cond(jnp.any(prev < 0), lambda p: jnp.where(p >= 0, p, _entry(g, q)),
                         lambda p: p, prev.astype(jnp.int32))
-    for _ in range(max(1, hops)):
-        best, d2, _ = _hop(g, g.near, g.r_near, q, best)
+    best, d2, _ = _hops(g, g.near, g.r_near, q, best, _at_least_one(hops))
     return best.astype(jnp.int32), jnp.sqrt(d2)

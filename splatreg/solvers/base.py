@@ -33,7 +33,7 @@ from splatreg.residuals.target import PreparedTarget, merge_needs, prepare_targe
 
 __all__ = [
     "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation", "Search",
-    "prepare_objective", "evaluate", "tangent_scale", "prepared_dtype", "target_needs",
+    "prepare_objective", "evaluate", "shared_matches", "assemble", "tangent_scale", "prepared_dtype", "target_needs",
 ]
 
 
@@ -197,27 +197,45 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
     them so a trial step is compared with the current cost under the same loss.
 
     The terms of each of ``objective.searches`` (an ICP and an SDF term over one source sample
-    and target) share ONE nearest-neighbour search per pose; ``warm`` (an earlier evaluation's ``warm``)
-    starts each search from that pose's answers (:mod:`splatreg.search.warm`: the answers stay
-    exact, only the cost changes; ``hops`` static, see :func:`splatreg.search.warm.warm_nearest`).
-    ``None`` searches from scratch. ``exact=False`` (static) runs each shared search as the
-    residual's :meth:`~splatreg.residuals.base.PreparedResidual.approx_match` instead: ``hops``
-    greedy steps over the target's k-NN lists, no exactness guarantee (a coarse stage).
+    and target) share ONE nearest-neighbour search per pose (:func:`shared_matches`; ``warm``,
+    ``hops``, ``exact`` are its arguments); :func:`assemble` then builds the evaluation from
+    those matches.
     """
-    matches = {}
-    new_warm = []
+    return assemble(objective, T, ref_scales, shared_matches(objective, T, warm, hops, exact))
+
+
+def shared_matches(objective: Objective, T, warm=None, hops: int = 1,
+                   exact: bool = True) -> tuple:
+    """The correspondences of each of ``objective.searches`` at pose ``T``: one residual
+    ``match`` per search, a tuple in their order.
+
+    ``warm`` (an earlier evaluation's ``warm``) starts each search from that pose's answers
+    (:mod:`splatreg.search.warm`: the answers stay exact, only the cost changes; ``hops``
+    static, see :func:`splatreg.search.warm.warm_nearest`). ``None`` searches from scratch.
+    ``exact=False`` (static) runs each shared search as the residual's
+    :meth:`~splatreg.residuals.base.PreparedResidual.approx_match` instead: ``hops`` greedy
+    steps over the target's k-NN lists, no exactness guarantee (a coarse stage).
+    """
+    out = []
     for s, search in enumerate(objective.searches):
         k0 = search.members[0]
         res, st = objective.residuals[k0], objective.states[k0]
         prev = None if warm is None else warm[s]
-        m = res.match(T, st, prev, hops, _beyond(objective, search)) if exact \
-            else res.approx_match(T, st, prev, hops)
-        new_warm.append(m[0])
-        matches.update({k: m for k in search.members})
+        out.append(res.match(T, st, prev, hops, _beyond(objective, search)) if exact
+                   else res.approx_match(T, st, prev, hops))
+    return tuple(out)
+
+
+def assemble(objective: Objective, T, ref_scales, matches: tuple) -> Evaluation:
+    """:func:`evaluate` at pose ``T`` from the shared searches' ``matches``
+    (:func:`shared_matches` at the same pose); terms outside every shared search find their own
+    correspondences. Matches found once at a pose serve several assemblies there (the LM's
+    start cost under its final robust scales)."""
+    by_term = {k: m for search, m in zip(objective.searches, matches) for k in search.members}
     parts = []
     for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
         ref = None if ref_scales is None else ref_scales[k]
-        parts.append(_one_term(res, st, T, objective.transform, ref, matches.get(k)))
+        parts.append(_one_term(res, st, T, objective.transform, ref, by_term.get(k)))
     H = sum(p[0] for p in parts)
     g = sum(p[1] for p in parts)
     terms = jnp.stack([p[2] for p in parts])
@@ -226,7 +244,7 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
         H=H, g=g, cost=jnp.sum(terms), cost_ref=jnp.sum(terms_ref),
         scales=jnp.stack([jnp.asarray(p[4], T.dtype) for p in parts]), terms=terms,
         n_valid=jnp.stack([p[5] for p in parts]), stats=tuple(p[6] for p in parts),
-        warm=tuple(new_warm),
+        warm=tuple(m[0] for m in matches),
     )
 
 

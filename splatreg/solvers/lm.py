@@ -24,7 +24,10 @@ Each iteration (the four visible steps of ICP, inside the loop):
    lower (then ``lambda /= factor``), else keep ``T`` and ``lambda *= factor``; test convergence.
 
 The trial pose's linearisation is reused as the next iterate's when accepted, so one iteration
-costs one correspondence search and one assembly. Terms that search the same target from the
+costs one correspondence search and one assembly. The loop's first trip evaluates the start pose
+through the same body (its search takes more hops from its seeds), so the compiled program holds
+one copy of the search per stage; the start cost under the final robust scales is re-assembled
+from the start's matches, without searching again. Terms that search the same target from the
 same source sample (the ICP and SDF terms of one solve) share one search per evaluation
 (:func:`~splatreg.solvers.base.evaluate`), warm-started from the previous iterate's answers
 (:mod:`splatreg.search.warm`); shared arrays are passed to the compiled program once.
@@ -62,8 +65,8 @@ from splatreg.core import lie
 from splatreg.core.types import validate_transform
 from splatreg.program_store import stored_program
 from splatreg.solvers.base import (
-    DenseSolver, Evaluation, NormalEquations, Objective, Solver, evaluate,
-    prepare_objective, prepared_dtype, tangent_scale,
+    DenseSolver, Evaluation, NormalEquations, Objective, Solver, assemble, evaluate,
+    prepare_objective, prepared_dtype, shared_matches, tangent_scale,
 )
 from splatreg.solvers.lm_report import (
     CONVERGED_COST, CONVERGED_GRADIENT, CONVERGED_REASONS, CONVERGED_STEP, MAX_ITERS, NONFINITE,
@@ -147,6 +150,8 @@ class _Carry(NamedTuple):
     reason: Any
     hist: Any
     step: Any
+    first: Any  # the first trip: it evaluates the start pose
+    start: tuple  # the start pose's matches (shared_matches), once the first trip has run
 
 
 def _damping_diag(H):
@@ -161,33 +166,45 @@ def _grad_small(ev: Evaluation, scale, params: LMParams):
     return g <= params.gtol * ev.cost + jnp.finfo(ev.cost.dtype).tiny
 
 
-def _step(objective: Objective, solver: Solver, params: LMParams, scale, c: _Carry,
+def _step(objective: Objective, solver: Solver, params: LMParams, scale, hops, c: _Carry,
           exact: bool = True) -> _Carry:
-    ev = c.ev
+    """One trip of the loop: on the first, the evaluation of the start pose (``hops[0]``
+    search hops, every row's start from the carry's ``ev.warm``); then a damped step, its
+    evaluation (``hops[1]``) and the accept / reject test. One body, so the program holds one
+    copy of the correspondence search."""
+    ev, first = c.ev, c.first
     delta = solver.solve(NormalEquations(ev.H, ev.g, c.lam, _damping_diag(ev.H)))
-    finite_step = jnp.all(jnp.isfinite(delta))
+    finite_step = jnp.all(jnp.isfinite(delta)) & ~first
     delta = jnp.where(finite_step, delta, 0)
-    T_try = lie.retract(c.T, delta)
-    ev_try = evaluate(objective, T_try, ev.scales, ev.warm,
-                      hops=1 if exact else _COARSE_HOPS, exact=exact)
-    accept = finite_step & jnp.isfinite(ev_try.cost) & (ev_try.cost_ref < ev.cost)
-    step = jnp.linalg.norm(delta / scale)
+    T_try = jnp.where(first, c.T, lie.retract(c.T, delta))
+    m = shared_matches(objective, T_try, ev.warm, jnp.where(first, hops[0], hops[1]),
+                       exact=exact)
+    ev_try = assemble(objective, T_try, ev.scales, m)
+    accept = first | (finite_step & jnp.isfinite(ev_try.cost_ref) & (ev_try.cost_ref < ev.cost))
+    step = jnp.where(first, jnp.inf, jnp.linalg.norm(delta / scale))
     decrease = ev.cost - ev_try.cost_ref
     T = jnp.where(accept, T_try, c.T)
     new_ev = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), ev_try, ev)
-    lam = jnp.where(accept, jnp.maximum(c.lam / params.lambda_factor, params.lambda_min),
-                    c.lam * params.lambda_factor)
+    lam = jnp.where(first, c.lam,
+                    jnp.where(accept, jnp.maximum(c.lam / params.lambda_factor, params.lambda_min),
+                              c.lam * params.lambda_factor))
     small = jnp.where(accept, params.xtol, _REJECTED_XTOL_MULT * params.xtol)
     reason = jnp.select(
-        [finite_step & (step <= small),
+        [first & ~jnp.isfinite(ev_try.cost),
+         first & _grad_small(ev_try, scale, params),
+         first,
+         finite_step & (step <= small),
          accept & (decrease <= params.ftol * ev.cost),
          accept & _grad_small(new_ev, scale, params),
          lam > params.lambda_max],
-        [CONVERGED_STEP, CONVERGED_COST, CONVERGED_GRADIENT, STALLED], RUNNING,
+        [NONFINITE, CONVERGED_GRADIENT, RUNNING, CONVERGED_STEP, CONVERGED_COST,
+         CONVERGED_GRADIENT, STALLED], RUNNING,
     ).astype(jnp.int32)
-    it = c.it + 1
+    it = c.it + (~first).astype(jnp.int32)
     hist = c.hist.at[it].set(new_ev.cost)
-    return _Carry(T, new_ev, lam, it, c.n_acc + accept.astype(jnp.int32), reason, hist, step)
+    start = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), m, c.start)
+    return _Carry(T, new_ev, lam, it, c.n_acc + (accept & ~first).astype(jnp.int32), reason,
+                  hist, step, jnp.zeros_like(first), start)
 
 
 def _covariance(H, scale):
@@ -228,26 +245,47 @@ def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True)
     solver = DenseSolver() if solver is None else solver
     T0 = jnp.asarray(T0, dtype)
     scale = tangent_scale(objective.length_scale, objective.dof, dtype)
-    # seeds are neighbouring rows' answers, not the rows' own: a few greedy hops each
-    ev0 = evaluate(objective, T0, None, warm, hops=_SEED_HOPS if exact else _ENTRY_HOPS,
-                   exact=exact)
-    reason0 = jnp.where(~jnp.isfinite(ev0.cost), NONFINITE,
-                        jnp.where(_grad_small(ev0, scale, params), CONVERGED_GRADIENT, RUNNING))
-    hist = jnp.full((max_iters + 1,), jnp.nan, dtype).at[0].set(ev0.cost)
-    c0 = _Carry(T0, ev0, params.lambda_init, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32),
-                jnp.asarray(reason0, jnp.int32), hist, jnp.asarray(jnp.inf, dtype))
+    # the start's search: seeds are neighbouring rows' answers, not the rows' own (a few greedy
+    # hops each); without seeds, every row starts from scratch (-1)
+    hops = (_SEED_HOPS, 1) if exact else (_ENTRY_HOPS, _COARSE_HOPS)
+    seeds = _no_starts(objective) if warm is None else tuple(warm)
     c = jax.lax.while_loop(
-        lambda c: (c.reason == RUNNING) & (c.it < max_iters),
-        lambda c: _step(objective, solver, params, scale, c, exact), c0,
+        lambda c: c.first | ((c.reason == RUNNING) & (c.it < max_iters)),
+        lambda c: _step(objective, solver, params, scale, hops, c, exact),
+        _first_carry(objective, T0, params, max_iters, seeds, exact),
     )
     reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
     cov, ok = _covariance(c.ev.H, scale)
     converged = (reason >= CONVERGED_STEP) & (reason <= CONVERGED_GRADIENT)
-    # the solver's own measure at the start, for "never worse than the start" (the start's
-    # answers seed its search, so it certifies at once)
-    start_cost = evaluate(objective, T0, c.ev.scales, ev0.warm,
-                          hops=_SEED_HOPS if exact else _COARSE_HOPS, exact=exact).cost_ref
+    # the solver's own measure at the start, for "never worse than the start" (from the
+    # start's matches: no second search there)
+    start_cost = assemble(objective, T0, c.ev.scales, c.start).cost_ref
     return _result(c, reason, cov, ok, converged, start_cost), c.ev.warm
+
+
+def _no_starts(objective: Objective) -> tuple:
+    """``-1`` (no start) for every row of each shared search."""
+    return tuple(jnp.full((objective.states[s.members[0]].source_points.shape[0],), -1, jnp.int32)
+                 for s in objective.searches)
+
+
+def _first_carry(objective, T0, params, max_iters, seeds, exact) -> _Carry:
+    """The carry before the first trip: the start pose, placeholder evaluation and matches of
+    the right structure (zeros; ``H`` the identity, so any solver's step is finite) with the
+    search seeds as ``warm``."""
+    dtype = T0.dtype
+
+    def shapes():
+        m = shared_matches(objective, T0, seeds, 1, exact=exact)
+        return assemble(objective, T0, None, m), m
+
+    ev, m = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(shapes))
+    ev = ev._replace(H=jnp.eye(ev.H.shape[0], dtype=ev.H.dtype), scales=jnp.ones_like(ev.scales),
+                     warm=tuple(jnp.asarray(w, jnp.int32) for w in seeds))
+    zero = jnp.asarray(0, jnp.int32)
+    return _Carry(T0, ev, params.lambda_init, zero, zero, zero + RUNNING,
+                  jnp.full((max_iters + 1,), jnp.nan, dtype), jnp.asarray(jnp.inf, dtype),
+                  jnp.asarray(True), m)
 
 
 def _result(c: _Carry, reason, cov, ok, converged, start_cost) -> LMResult:
