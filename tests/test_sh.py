@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 from scipy.special import sph_harm_y
 
 from splatreg.geometry.sh import (
+    render_sh_degree,
     SH_C0, eval_sh, rgb_to_sh, rotate_sh, sh_basis, sh_degree_of, sh_rotation_matrix, sh_to_rgb,
 )
 
@@ -158,3 +159,16 @@ def test_bad_inputs_raise():
         sh_basis(np.ones((2, 2)), 1)
     with pytest.raises(ValueError, match="not a square"):
         sh_degree_of(8)
+
+
+def test_render_sh_degree_resolves_and_refuses_impossible_degrees():
+    rgb, sh3 = np.zeros((5, 3)), np.zeros((5, 16, 3))
+    assert render_sh_degree(None, rgb) is None and render_sh_degree(0, rgb) is None
+    assert render_sh_degree(None, sh3) is None and render_sh_degree(2, sh3) == 2
+    with pytest.raises(ValueError, match="RGB"):
+        render_sh_degree(2, rgb)
+    with pytest.raises(ValueError, match="exceeds the colours' SH degree 1"):
+        render_sh_degree(2, np.zeros((5, 4, 3)))
+    for bad in (4, -1, True, 1.5):
+        with pytest.raises(ValueError, match="sh_degree: expected None or 0..3"):
+            render_sh_degree(bad, sh3)

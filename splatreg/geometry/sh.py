@@ -22,7 +22,7 @@ import numpy as np
 
 __all__ = [
     "SH_C0", "sh_basis", "eval_sh", "rotate_sh", "sh_rotation_matrix",
-    "sh_to_rgb", "rgb_to_sh", "num_sh_coeffs", "sh_degree_of",
+    "sh_to_rgb", "rgb_to_sh", "num_sh_coeffs", "sh_degree_of", "render_sh_degree",
 ]
 
 SH_C0 = 0.28209479177387814
@@ -47,6 +47,24 @@ def sh_degree_of(k: int) -> int:
     if deg > MAX_DEGREE:
         raise ValueError(f"SH degree {deg} (K={k}) not supported; degrees 0..{MAX_DEGREE}")
     return deg
+
+
+def render_sh_degree(sh_degree, colors):
+    """The SH degree a render of ``colors`` uses: ``None`` for ``(N, 3)`` RGB (with
+    ``sh_degree`` ``None`` or 0) and for SH colours at their full degree (``sh_degree=None``),
+    else ``sh_degree``. ``ValueError`` for a degree outside 0..3, a degree above 0 for RGB
+    colours, or one above the colours' own degree."""
+    if sh_degree is not None and (isinstance(sh_degree, bool)
+                                  or sh_degree not in range(MAX_DEGREE + 1)):
+        raise ValueError(f"sh_degree: expected None or 0..{MAX_DEGREE}, got {sh_degree!r}")
+    if np.ndim(colors) == 2:
+        if sh_degree not in (None, 0):
+            raise ValueError(f"sh_degree={sh_degree} given but the colours are (N, 3) RGB")
+        return None
+    have = int(round(np.sqrt(np.shape(colors)[1]))) - 1
+    if sh_degree is not None and sh_degree > have:
+        raise ValueError(f"sh_degree: {sh_degree} exceeds the colours' SH degree {have}")
+    return sh_degree
 
 
 def _check_degree(degree) -> int:

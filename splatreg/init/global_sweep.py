@@ -63,6 +63,7 @@ from jax import lax
 from splatreg.core import lie
 from splatreg.core.types import Gaussians, validate_gaussians
 from splatreg.core.validation import check_option, host_points
+from splatreg.init.ambiguity import decide, distinct_best, rotation_angle_cos
 from splatreg.program_store import stored_program
 
 __all__ = ["global_align", "kabsch_umeyama", "super_fibonacci_quaternions"]
@@ -303,23 +304,6 @@ def _surface_scores(pose: _Pose, P, Q, Np, Nq, ttab, stab, trim, eps):
     return jnp.sqrt(jnp.sum(w * c) / jnp.sum(w)), c
 
 
-def _cos_angle(Ra, Rb):
-    """Cosine of the rotation angle between ``Ra (..., 3, 3)`` and ``Rb (3, 3)``."""
-    return (jnp.einsum("...ij,ij->...", Ra, Rb) - 1.0) / 2.0
-
-
-def _distinct_best(R, score, n: int, cos_gap):
-    """Indices of the ``n`` best candidates, greedily at least the gap apart in rotation (when
-    fewer distinct ones exist, the remaining picks repeat the overall best)."""
-
-    def pick(alive, _):
-        i = jnp.argmin(jnp.where(alive, score, jnp.inf))
-        i = jnp.where(jnp.any(alive), i, jnp.argmin(score))
-        return alive & (_cos_angle(R, R[i]) < cos_gap), i
-
-    return lax.scan(pick, jnp.ones(score.shape, bool), None, length=n)[1]
-
-
 @stored_program(name="splatreg.init.global_sweep._sweep")
 def _sweep(tgt, src, quats, trim, cos_gap, tau_factor, eps, scale_dof, *, n_coarse, grid, k_nn,
            icp_iters, refine_iters, n_refine):
@@ -331,7 +315,9 @@ def _sweep(tgt, src, quats, trim, cos_gap, tau_factor, eps, scale_dof, *, n_coar
     P1, Q1 = src[:n_coarse], tgt[:n_coarse]
     coarse = jax.vmap(lambda p: _icp(p, P1, ttab, trim, icp_iters))(init)
     coarse_score = jax.vmap(lambda p: _score(p, P1, Q1, ttab, stab, trim))(coarse)
-    idx = _distinct_best(coarse.R, coarse_score, n_refine, cos_gap)
+    # the best (lowest-scored) candidates pairwise apart in rotation
+    idx, _ = distinct_best(coarse.R, jnp.zeros((n, 3), tgt.dtype), -coarse_score, n_refine,
+                           cos_gap)
     Np, Nq = _normals(src), _normals(tgt)
 
     def refine(pose):
@@ -342,7 +328,7 @@ def _sweep(tgt, src, quats, trim, cos_gap, tau_factor, eps, scale_dof, *, n_coar
     tau = tau_factor * jnp.min(rmse)
     score = jnp.sqrt(jnp.mean(jnp.minimum(cost, tau * tau), -1))
     best = jnp.argmin(score)
-    cos_b = _cos_angle(fine.R, fine.R[best])
+    cos_b = rotation_angle_cos(fine.R, fine.R[best])
     other = jnp.where(cos_b < cos_gap, score, jnp.inf)
     runner = jnp.argmin(other)
     return dict(R=fine.R, t=fine.t, s=fine.s, score=score, rmse=rmse, tau=tau, best=best,
@@ -472,13 +458,12 @@ def _diagnostics(out: dict, hyps: np.ndarray, unit: float, ambiguity_ratio: floa
     """Winner / runner-up diagnostics from the compiled sweep's outputs (host side)."""
     b = int(out["best"])
     score, runner = float(out["score"][b]) * unit, float(out["runner_score"]) * unit
-    has_runner = bool(np.isfinite(runner))
     gap = math.degrees(math.acos(float(np.clip(out["runner_cos"], -1.0, 1.0))))
+    ambiguous, confidence = decide(score, runner, ambiguity_ratio)
     return dict(
         score=score, rmse=float(out["rmse"][b]) * unit, runner_up_score=runner,
-        rotation_gap_deg=gap if has_runner else float("nan"),
-        ambiguous=bool(has_runner and runner <= ambiguity_ratio * score),
-        confidence=float(np.clip(1.0 - score / runner, 0.0, 1.0)) if has_runner else 1.0,
+        rotation_gap_deg=gap if np.isfinite(runner) else float("nan"),
+        ambiguous=ambiguous, confidence=confidence,
         scale=lie.host_scale(hyps[b]),
         hypotheses=hyps, hypothesis_scores=np.asarray(out["score"], np.float64) * unit,
     )

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from splatreg.init.ambiguity import distinct_best, rotation_angle_cos
 from splatreg.init.global_sweep import kabsch_umeyama  # a pure kernel (jit / vmap-able)
 
 __all__ = [
@@ -237,32 +238,6 @@ def score_hypotheses(R, t, s, P, Q, w, eps, *, block: int = 256):
     xs = tuple(padded(a).reshape((-1, blk) + a.shape[1:]) for a in (R, t, s))
     score, inl = lax.map(one, xs)
     return score.reshape(-1)[:n], inl.reshape(-1)[:n]
-
-
-def rotation_angle_cos(Ra, Rb):
-    """Cosine of the angle of ``Ra^T Rb`` (broadcasting ``(..., 3, 3)``)."""
-    return (jnp.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
-
-
-def distinct_best(R, t, score, n: int, cos_gap, trans_gap=jnp.inf):
-    """Indices of the ``n`` highest-``score`` hypotheses, greedily pairwise distinct.
-
-    A pick removes every hypothesis within the rotation gap (``cos angle > cos_gap``) AND
-    within ``trans_gap`` in translation of it. When fewer distinct hypotheses exist, the
-    remaining picks repeat the best one and ``distinct`` is ``False`` for them.
-    Returns ``(idx (n,), distinct (n,))``.
-    """
-
-    def pick(alive, _):
-        any_alive = jnp.any(alive)
-        i = jnp.argmax(jnp.where(alive, score, -jnp.inf))
-        i = jnp.where(any_alive, i, jnp.argmax(score))
-        near = (rotation_angle_cos(R, R[i]) > cos_gap) & (
-            jnp.linalg.norm(t - t[i], axis=-1) <= trans_gap)
-        return alive & ~near, (i, any_alive)
-
-    alive0 = jnp.isfinite(score)
-    return lax.scan(pick, alive0, None, length=int(n))[1]
 
 
 def _refit(R, t, s, P, Q, w, eps, iters: int, with_scale: bool):

@@ -20,6 +20,7 @@ from splatreg.init.keypoints import FeaturesUnavailable, _denormalise, _Frames, 
 from splatreg.init.overlap_icp import Poses, build_table, overlap_icp, overlap_score
 from splatreg.init.global_sweep import super_fibonacci_quaternions
 from splatreg.core import lie
+from splatreg.init.ambiguity import decide, runner_up
 from splatreg.init.ransac import distinct_best, match_features, ransac_hypotheses
 
 _INLIER = 1.5  # RANSAC inlier distance, in voxels
@@ -203,15 +204,11 @@ def _decide(refined: _Refined, ks: _Keys, kt: _Keys, opts: dict):
     """Pick the winner and read the ambiguity from the best distinct runner-up (host side)."""
     (R, t, s), score = refined.poses, refined.score
     b = int(np.argmin(score))
-    cos_b = np.clip((np.einsum("hij,ij->h", R, R[b]) - 1.0) / 2.0, -1.0, 1.0)
-    rot_gap = np.degrees(np.arccos(cos_b))
-    distinct = (rot_gap > opts["gap_deg"]) | (np.linalg.norm(t - t[b], axis=1) > opts["gap_trans"])
-    r_i = int(np.argmin(np.where(distinct, score, np.inf))) if distinct.any() else None
+    r_i, rot_gap = runner_up(R, score, b, opts["gap_deg"], t, opts["gap_trans"])
     runner = float(score[r_i]) if r_i is not None else float("inf")
     fit = float(refined.fit_s[b] if ks.m <= kt.m else refined.fit_t[b])
-    margin = 1.0 - score[b] / runner if np.isfinite(runner) and runner > 0 else 1.0
-    ambiguous = bool(runner <= opts["ambiguity_ratio"] * score[b] or fit < opts["min_fitness"])
-    diag = dict(ambiguous=ambiguous, confidence=float(np.clip(margin, 0.0, 1.0) * fit),
+    ambiguous, margin = decide(score[b], runner, opts["ambiguity_ratio"])
+    diag = dict(ambiguous=ambiguous or fit < opts["min_fitness"], confidence=margin * fit,
                 score=float(score[b]), runner_up_score=runner,
                 rotation_gap_deg=float(rot_gap[r_i]) if r_i is not None else float("nan"),
                 overlap=(float(refined.fit_t[b]), float(refined.fit_s[b])),

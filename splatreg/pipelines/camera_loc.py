@@ -27,6 +27,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.core.types import Gaussians, RegisterResult
+from splatreg.geometry.sh import render_sh_degree
 from splatreg.render.cameras import orbit_pose
 from splatreg.core.validation import check_int, check_option
 from splatreg.core.torch_compat import torch_compat
@@ -133,7 +134,7 @@ def localize_camera(splat, frame, init_T_WC, *, iters=150, lr=0.01, refold_every
         view = (*arrays[:4], jnp.asarray(T0, dt), splat.log_scales)
         capacity = overlap_capacity([view], jnp.asarray(K, dt), width, height, near=1e-3 * d)
     cap = capacity
-    sh = _sh_degree(sh_degree, arrays[4])
+    sh = render_sh_degree(sh_degree, arrays[4])
     hist, steps, T_best, loss_best = _adam_kernel(
         arrays, jnp.asarray(T0, dt), jnp.asarray(rgb, dt), jnp.asarray(mask, dt),
         jnp.asarray(K, dt), jnp.asarray(d, dt), jnp.asarray(lr, dt),
@@ -172,19 +173,6 @@ def _view_depth(splat, T_WC, K, width, height) -> float:
 def _render_arrays(g: Gaussians, dt):
     return tuple(jnp.asarray(a, dt) for a in (g.means, g.quats, g.scales,
                                               jnp.reshape(g.opacities, (-1,)), g.colors))
-
-
-def _sh_degree(sh_degree, colors):
-    if sh_degree is not None and (isinstance(sh_degree, bool) or sh_degree not in (0, 1, 2, 3)):
-        raise ValueError(f"sh_degree: expected None or 0..3, got {sh_degree!r}")
-    if np.ndim(colors) == 2:
-        if sh_degree not in (None, 0):
-            raise ValueError(f"sh_degree={sh_degree} given but splat.colors are (N, 3) RGB")
-        return None
-    have = int(round(np.sqrt(np.shape(colors)[1]))) - 1
-    if sh_degree is not None and sh_degree > have:
-        raise ValueError(f"sh_degree: {sh_degree} exceeds the colours' SH degree {have}")
-    return sh_degree
 
 
 def _pixel_loss(r, k):

@@ -35,6 +35,7 @@ from splatreg.core import lie
 from splatreg.core.types import Frame, Gaussians, validate_gaussians, validate_points
 from splatreg.core.types import validate_transform
 from splatreg.core.validation import INIT_MODES, check_option, points_as_gaussians
+from splatreg.init.ambiguity import decide, runner_up
 from splatreg.quality import QualityConfig, resolve_quality
 from splatreg.core.torch_compat import torch_compat, torch_compat_methods
 
@@ -227,15 +228,13 @@ def view_ambiguity(model, observation, T_SO, *, n_random=24, n_obs=256, n_model=
                                      keep=float(keep), point_weight=float(point_weight))
     Rk, score = np.asarray(Rk, np.float64), np.asarray(score, np.float64)
     b = int(np.argmin(score))
-    ang = np.degrees(np.arccos(np.clip((np.einsum("kij,ij->k", Rk, Rk[b]) - 1) / 2, -1, 1)))
-    far = ang > gap_deg
-    r = int(np.flatnonzero(far)[np.argmin(score[far])]) if far.any() else None
+    r, ang = runner_up(Rk, score, b, gap_deg)
     best, runner = float(score[b]), float(score[r]) if r is not None else float("inf")
     est_best = bool(ang[0] <= gap_deg or score[0] <= ambiguity_ratio * best)
+    ambiguous, confidence = decide(best, runner, ambiguity_ratio)
     return dict(best_score=best, runner_up_score=runner,
                 rotation_gap_deg=float(ang[r]) if r is not None else float("nan"),
-                ambiguous=bool(runner <= ambiguity_ratio * best or not est_best),
-                confidence=float(np.clip(1.0 - best / runner, 0.0, 1.0)) if runner > 0 else 0.0,
+                ambiguous=ambiguous or not est_best, confidence=confidence,
                 estimate_is_best=est_best)
 
 

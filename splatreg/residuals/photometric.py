@@ -54,6 +54,7 @@ import numpy as np
 from splatreg.core import lie
 from splatreg.core.types import Gaussians
 from splatreg.core.validation import check_int, check_option
+from splatreg.geometry.sh import render_sh_degree
 from splatreg.render.cameras import camera_ring, pinhole_intrinsics, source_cameras
 from splatreg.residuals.base import PreparedResidual, RobustKernel, Rows, dof_of
 from splatreg.residuals.image_ops import dssim_map, fit_exposure, gaussian_blur
@@ -210,7 +211,7 @@ class Photometric(PreparedResidual):
         return self._call_renderer(arrays, bool(g.log_scales), cams, K, near, capacity)
 
     def _call_renderer(self, arrays, log_scales, cams, K, near, capacity):
-        sh = _sh_degree(self.sh_degree, arrays[4])
+        sh = render_sh_degree(self.sh_degree, arrays[4])
         if self.render_fn is not None:
             return self.render_fn(*arrays, cams, K, self.width, self.height, sh_degree=sh,
                                   log_scales=log_scales)
@@ -290,12 +291,6 @@ def _hide(g, mask):
     m = jnp.asarray(mask, bool).reshape(-1)
     op = jnp.reshape(g.opacities, (-1,))
     return g.replace(opacities=jnp.where(m, op, jnp.asarray(-40.0, op.dtype)))
-
-
-def _sh_degree(sh_degree, colors):
-    if np.ndim(colors) == 2:
-        return None if sh_degree in (None, 0) else sh_degree
-    return sh_degree
 
 
 def center_radius(g):
