@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from splatreg.search.grid import LEAF, SB, box_ranges, cell_coords, expand_ranges, spatial_order
+from splatreg.search.metric import min_slot, sq_dist
 
 _BLOCK = 4  # queries per tier-1 block
 _CHUNK = 1024  # queries per loop step of tiers 1-2 (keeps the working set in cache)
@@ -69,16 +70,6 @@ def plan(k: int) -> dict:
     return dict(block=block, rho=rho, w1=w1, c1=c1, u2=(w1 - 2) / 2)
 
 
-def _min_slot(d, iota):
-    """Smallest value per row and its first slot.
-
-    ``iota`` is a float iota (a float where-min vectorises better on CPU than an int one).
-    """
-    m = jnp.min(d, -1, keepdims=True)
-    j = jnp.min(jnp.where(d == m, iota, jnp.inf), -1, keepdims=True)
-    return m, jnp.minimum(j, d.shape[-1] - 1).astype(jnp.int32)
-
-
 def _select_flat(d, k: int):
     """``select_k`` without the group pruning (repeated min, or ``lax.top_k`` for large k).
 
@@ -93,12 +84,12 @@ def _select_flat(d, k: int):
         return -neg, slot.astype(jnp.int32)
     iota = jnp.arange(c, dtype=d.dtype)
     if k == 1:
-        return _min_slot(d, iota)
+        return min_slot(d, iota, keepdims=True)
     top = jnp.finfo(d.dtype).max
     d = jnp.minimum(d, top)
 
     def step(d):
-        m, j = _min_slot(d, iota)
+        m, j = min_slot(d, iota, keepdims=True)
         return m, j, jnp.where(iota == j.astype(d.dtype), jnp.inf, d)
 
     if k <= _UNROLL_K:
@@ -147,8 +138,8 @@ def select_k(d, k: int):
 
 def _sq_dists(cx, cy, cz, q):
     """``(nb, B, C)`` squared distances of block queries ``q (nb, B, 3)`` to candidates."""
-    return ((cx[:, None, :] - q[..., 0:1]) ** 2 + (cy[:, None, :] - q[..., 1:2]) ** 2
-            + (cz[:, None, :] - q[..., 2:3]) ** 2)
+    return sq_dist(cx[:, None, :], cy[:, None, :], cz[:, None, :], q[..., 0:1], q[..., 1:2],
+                   q[..., 2:3])
 
 
 def block_knn(g: dict, qb, u, w: int, c: int, k: int, n_sb: int):
@@ -281,7 +272,7 @@ def _merge_insert(best, dd, rows, k: int):
 
     def body(st):
         dd, (bi, bv) = st
-        m, j = _min_slot(dd, iota)
+        m, j = min_slot(dd, iota, keepdims=True)
         hit = m < bv[..., -1:]
         r = jnp.sum(jnp.where(bv <= m, 1, 0), -1, keepdims=True, dtype=jnp.int32)
         row = jnp.take_along_axis(rows, j, -1)

@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from splatreg.search.metric import min_slot, sq_dist
+
 __all__ = ["Tiles", "kd_order", "tile_layout", "build_tiles", "tiled_nearest"]
 
 _MIN_TILE = 32  # anchors per tile at least (tiles hold 32..63 rows)
@@ -107,11 +109,6 @@ def build_tiles(points, mask=None, min_tile: int = _MIN_TILE) -> Tiles:
                  rows.reshape(1 << depth, ta).astype(jnp.int32), ok, lo, hi)
 
 
-def _d2(ax, ay, az, qx, qy, qz):
-    """Squared distances in the spatial index's summation order (broadcasting)."""
-    return (ax - qx) ** 2 + (ay - qy) ** 2 + (az - qz) ** 2
-
-
 def _gap(lo, hi, q):
     return jnp.maximum(jnp.maximum(lo - q, q - hi), 0)
 
@@ -132,8 +129,8 @@ def _candidates(t: Tiles, qx, qy, qz, m: int, m2: int):
     sel = order[:, :m]
     c = [a[sel].reshape(nq, 1, -1) for a in (t.x, t.y, t.z)]  # (nq, 1, m*ta)
     ci = t.ids[sel].reshape(nq, -1)
-    d2 = _d2(*c, qx[..., None], qy[..., None], qz[..., None])  # masked slots: inf
-    best, slot = _min_slot(d2)  # (nq, tq)
+    d2 = sq_dist(*c, qx[..., None], qy[..., None], qz[..., None])  # masked slots: inf
+    best, slot = min_slot(d2)  # (nq, tq)
     ids = jnp.take_along_axis(ci, slot, -1)
     # the next m2 tiles per point (point-to-box), every farther tile by the box-to-box bound
     full = kk == m + m2 + 1
@@ -147,15 +144,6 @@ def _candidates(t: Tiles, qx, qy, qz, m: int, m2: int):
     if full:
         bound = jnp.minimum(bound, -neg[:, -1:])
     return best, ids, best <= bound
-
-
-def _min_slot(d2):
-    """Row minimum and its first slot (a float where-min: vectorises better on CPU than
-    ``argmin``'s variadic reduction)."""
-    best = jnp.min(d2, -1)
-    iota = jnp.arange(d2.shape[-1], dtype=d2.dtype)
-    slot = jnp.min(jnp.where(d2 == best[..., None], iota, jnp.inf), -1)
-    return best, jnp.minimum(slot, d2.shape[-1] - 1).astype(jnp.int32)
 
 
 def _rows_fix(ok, state, chunk: int, step):
@@ -188,8 +176,8 @@ def _own_tiles(t: Tiles, q, best, ids, ok, m: int, chunk: int):
         lb = g[0] ** 2 + g[1] ** 2 + g[2] ** 2  # (chunk, nt)
         _, sel = lax.top_k(-lb, m)
         c = [a[sel].reshape(chunk, -1) for a in (t.x, t.y, t.z)]  # (chunk, m*ta)
-        d2 = _d2(*c, qr[:, 0:1], qr[:, 1:2], qr[:, 2:3])
-        d_min, slot = _min_slot(d2)
+        d2 = sq_dist(*c, qr[:, 0:1], qr[:, 1:2], qr[:, 2:3])
+        d_min, slot = min_slot(d2)
         chosen = jnp.zeros(lb.shape, bool).at[jnp.arange(chunk)[:, None], sel].set(True)
         cert = d_min <= jnp.min(jnp.where(chosen, jnp.inf, lb), -1)
         w = jnp.where(live, rows, n)
@@ -210,7 +198,7 @@ def _brute_fix(t: Tiles, q, best, ids, ok, chunk: int):
     def step(rows, live, st):
         best, ids = st
         qr = q[rows]
-        d_min, slot = _min_slot(_d2(ax, ay, az, qr[:, 0:1], qr[:, 1:2], qr[:, 2:3]))
+        d_min, slot = min_slot(sq_dist(ax, ay, az, qr[:, 0:1], qr[:, 1:2], qr[:, 2:3]))
         w = jnp.where(live, rows, n)
         return best.at[w].set(d_min, mode="drop"), ids.at[w].set(ai[slot], mode="drop")
 

@@ -49,6 +49,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from splatreg.search.metric import min_slot, sq_dist
+
 __all__ = ["HOP_K", "HopGraph", "hop_graph", "warm_nearest", "first_nearest", "greedy_nearest"]
 
 HOP_K = 16  # candidates tested per query in tier 1 (columns of the k-NN lists)
@@ -102,10 +104,9 @@ def _hop_graph(points, mask, ids, last_near, last) -> HopGraph:
 
 
 def _d2(points, rows, q):
-    """Squared distance of ``q (..., 3)`` to ``points[rows]``, summed as :mod:`splatreg.search.exact`."""
+    """Squared distance of ``q (..., 3)`` to ``points[rows]`` (:func:`~splatreg.search.metric.sq_dist`)."""
     a = points[rows]
-    return ((a[..., 0] - q[..., 0]) ** 2 + (a[..., 1] - q[..., 1]) ** 2
-            + (a[..., 2] - q[..., 2]) ** 2)
+    return sq_dist(a[..., 0], a[..., 1], a[..., 2], q[..., 0], q[..., 1], q[..., 2])
 
 
 def _hop(g: HopGraph, lists, radius, q, start, beyond=None):
@@ -140,23 +141,16 @@ def _at_least_one(n):
 def _d2_all(points, q):
     """``(Q, M)`` squared distances of queries ``q`` to every anchor of a :class:`HopGraph`
     (``inf`` at masked ones: they are parked at ``+inf``)."""
-    return ((points[None, :, 0] - q[:, 0:1]) ** 2 + (points[None, :, 1] - q[:, 1:2]) ** 2
-            + (points[None, :, 2] - q[:, 2:3]) ** 2)
+    return sq_dist(points[None, :, 0], points[None, :, 1], points[None, :, 2], q[:, 0:1],
+                   q[:, 1:2], q[:, 2:3])
 
 
 def _brute(g: HopGraph, q):
     """Nearest valid anchor of a few queries by comparing every anchor (same distance
     expression; ties: the lowest row). A row minimum, then the first row attaining it: two
     vectorised reductions (much faster on CPU than ``argmin``'s index-carrying one)."""
-    p = g.points
-    d2 = _d2_all(p, q)
-    m = jnp.min(d2, axis=1, keepdims=True)
-    if p.shape[0] < (1 << 24):  # row ids exact in a float32 iota
-        iota = jnp.arange(p.shape[0], dtype=jnp.float32)
-        j = jnp.min(jnp.where(d2 == m, iota, jnp.inf), axis=1).astype(jnp.int32)
-    else:
-        j = jnp.argmin(d2, axis=1).astype(jnp.int32)
-    return jnp.minimum(j, p.shape[0] - 1), jnp.sqrt(m[:, 0])
+    m, j = min_slot(_d2_all(g.points, q))
+    return j, jnp.sqrt(m)
 
 
 def _scatter(base, rows, vals, live):
