@@ -37,6 +37,7 @@ import numpy as np
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.core.validation import check_option
 from splatreg.core.validation import as_positive_int
+from splatreg.program_store import stored_program
 
 __all__ = ["estimate_anchor_normals", "pca_normals", "orient_away_from"]
 
@@ -104,7 +105,7 @@ def orient_away_from(points, normals, center):
     return jnp.where((s < 0)[:, None], -normals, normals)
 
 
-@jax.jit
+@stored_program(name="splatreg.geometry.normals._pca_away_from_centroid")
 def _pca_away_from_centroid(points, neighbour_idx):
     """:func:`pca_normals` then :func:`orient_away_from` the centroid, in one program."""
     return orient_away_from(points, pca_normals(points, neighbour_idx), jnp.mean(points, axis=0))

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from splatreg.core import lie
 from splatreg.residuals.target import is_traced
+from splatreg.program_store import stored_program
 
 __all__ = ["sample_rows", "spatial_order", "point_jacobian", "plane_jacobian", "map_rows"]
 
@@ -41,7 +42,7 @@ def spatial_order(points, mask):
     return jnp.asarray(_grid.host_sort_perm(_order_keys(points, mask)))
 
 
-@jax.jit
+@stored_program(name="splatreg.residuals.blocks._order_keys")
 def _order_keys(points, mask):
     from splatreg.search import grid as _grid
 

@@ -35,6 +35,7 @@ from splatreg.search import grid as _grid
 from splatreg.search.exact import block_knn, knn_ids
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.core.torch_compat import torch_compat, torch_compat_methods
+from splatreg.program_store import stored_program
 
 from splatreg.search.radius import (
     _check_radius, _check_bound, _slack, _pow2, _radius_ranges, _box_ranges, _radius_expand, _region_expand, _in_box, _radius_brute, _cat_pairs,
@@ -71,7 +72,8 @@ def _build_keys(points, valid, cell, n_sb: int):
 _from_perms = jax.jit(_grid.grid_from_perms, static_argnames=("n_sb",))
 
 
-_keys_only = jax.jit(_grid.grid_keys, static_argnames=("n_sb",))
+# the grid keys alone (the spacing given): ``cell`` must be an array (a traced operand)
+_keys_only = stored_program(_grid.grid_keys, name="splatreg.search.grid.grid_keys")
 
 
 def _build(points, valid, cell, n_sb: int, spacing=None):
@@ -85,7 +87,7 @@ def _build(points, valid, cell, n_sb: int, spacing=None):
     if spacing is None:
         spacing, cell, keys = _build_keys(points, valid, cell, n_sb)
     else:
-        keys = _keys_only(points, valid, cell, n_sb)
+        keys = _keys_only(points, valid, jnp.asarray(cell, points.dtype), n_sb)
     pb, ph = (_grid.host_sort_perm(keys[k]) for k in ("bucket", "hilbert"))
     return spacing, cell, _from_perms(points, valid, keys, pb, ph, n_sb)
 
