@@ -228,7 +228,9 @@ def lm_solve(objective: Objective, T0, params: LMParams | None = None, *, max_it
         max_iters: iteration cap (static: sizes the cost history).
         solver: step :class:`~splatreg.solvers.base.Solver` (default :class:`DenseSolver`).
         warm: optional start of each shared correspondence search (an ``Evaluation.warm``-like
-            tuple of ``(n,)`` anchor ids; ``None``: the first search is exact from scratch).
+            tuple of ``(n,)`` anchor ids, ``-1`` for a row without one; ``None``: no row has
+            one, and the first search starts each row from the index's cell starts, or from
+            scratch without them).
 
     Returns:
         :class:`LMResult`.
