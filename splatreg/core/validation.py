@@ -17,11 +17,14 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from splatreg.core.types import Frame, Gaussians, RegisterResult, validate_points
+from splatreg.core.types import (
+    Frame, Gaussians, RegisterResult, validate_points, validate_transform,
+)
 
 __all__ = ["INIT_MODES", "check_option", "is_point_array", "points_as_gaussians", "point_spacing",
            "geometry_degeneracy", "degenerate_reason", "flag_degenerate", "check_int",
-           "as_positive_int", "points_of", "host_points", "mask_of"]
+           "as_positive_int", "points_of", "host_points", "mask_of", "initial_pose",
+           "check_max_iters"]
 
 # The string forms of ``init`` that ``register`` accepts (the API reference's list).
 INIT_MODES = ("fast", "global", "features", "robust", "learned")
@@ -194,3 +197,22 @@ def mask_of(mask, n: int, name: str):
     if mask.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {tuple(mask.shape)}")
     return mask.astype(bool)
+
+
+def initial_pose(T0, dtype):
+    """``T0`` (``None`` -> identity) validated as a finite ``(4, 4)`` and cast to ``dtype``."""
+    if T0 is None:
+        return jnp.eye(4, dtype=dtype)
+    T0 = validate_transform(T0 if hasattr(T0, "shape") else np.asarray(T0), "T0")
+    if tuple(T0.shape) != (4, 4):
+        raise ValueError(f"T0: expected a single (4, 4) transform, got shape {tuple(T0.shape)}")
+    return jnp.asarray(T0, dtype)
+
+
+def check_max_iters(max_iters, default: int) -> int:
+    """``max_iters`` as an int ``>= 0`` (``None`` -> ``default``); ``ValueError`` otherwise."""
+    if max_iters is None:
+        return default
+    if isinstance(max_iters, bool) or not hasattr(max_iters, "__index__") or max_iters < 0:
+        raise ValueError(f"max_iters: expected an int >= 0 or None, got {max_iters!r}")
+    return int(max_iters)

@@ -62,7 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
-from splatreg.core.types import validate_transform
+from splatreg.core.validation import check_max_iters, initial_pose
 from splatreg.program_store import stored_program
 from splatreg.solvers.base import (
     DenseSolver, Evaluation, NormalEquations, Objective, Solver, assemble, evaluate,
@@ -387,24 +387,6 @@ def _run_compiled(objective, T0, params, max_iters, solver, stride):
 
 
 # --------------------------------------------------------------------------- shell
-
-
-def initial_pose(T0, dtype):
-    """``T0`` (``None`` -> identity) validated as a finite ``(4, 4)`` and cast to ``dtype``."""
-    if T0 is None:
-        return jnp.eye(4, dtype=dtype)
-    T0 = validate_transform(T0 if hasattr(T0, "shape") else np.asarray(T0), "T0")
-    if tuple(T0.shape) != (4, 4):
-        raise ValueError(f"T0: expected a single (4, 4) transform, got shape {tuple(T0.shape)}")
-    return jnp.asarray(T0, dtype)
-
-
-def check_max_iters(max_iters, default: int) -> int:
-    if max_iters is None:
-        return default
-    if isinstance(max_iters, bool) or not hasattr(max_iters, "__index__") or max_iters < 0:
-        raise ValueError(f"max_iters: expected an int >= 0 or None, got {max_iters!r}")
-    return int(max_iters)
 
 
 def prepare_run(residuals, target, source, T0, *, transform, max_iters, quality, target_mask,
