@@ -104,7 +104,7 @@ def _hop_graph(points, mask, ids, last_near, last) -> HopGraph:
 
 
 def _d2(points, rows, q):
-    """Squared distance of ``q (..., 3)`` to ``points[rows]`` (:func:`~splatreg.search.metric.sq_dist`)."""
+    """Squared distance of ``q (..., 3)`` to ``points[rows]`` (:func:`.metric.sq_dist`)."""
     a = points[rows]
     return sq_dist(a[..., 0], a[..., 1], a[..., 2], q[..., 0], q[..., 1], q[..., 2])
 
@@ -163,9 +163,9 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
     (:func:`hop_graph`), ``prev (Q,)`` start anchors (the previous answers; ``-1`` = none),
     ``hops`` tier-1 hops (``>= 1``; an int or traced). ``beyond`` (a distance, for callers
-    that reject every pair farther than it): a query whose nearest anchor is farther than ``beyond`` may get another
-    anchor, also farther than it (certified: every anchor is), instead of its exact one; such
-    a caller may pass a ``search`` capped at ``beyond`` (:func:`splatreg.search.index.nearest`).
+    that reject every pair farther than it): a query whose nearest anchor is farther than
+    ``beyond`` may get another anchor, also farther than it (certified: every anchor is),
+    instead of its exact one; such a caller may pass a ``search`` capped at ``beyond`` (:func:`splatreg.search.index.nearest`).
     ``box(q, bound) -> (idx, dist, ok)`` (optional,
     :func:`splatreg.search.index.nearest_within` over the same anchors): the box tier, before
     the brute force. Pure, fixed-shape, jit-able (see the module docstring).
