@@ -165,7 +165,8 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     ``hops`` tier-1 hops (``>= 1``; an int or traced). ``beyond`` (a distance, for callers
     that reject every pair farther than it): a query whose nearest anchor is farther than
     ``beyond`` may get another anchor, also farther than it (certified: every anchor is),
-    instead of its exact one; such a caller may pass a ``search`` capped at ``beyond`` (:func:`splatreg.search.index.nearest`).
+    instead of its exact one; such a caller may pass a ``search`` capped at ``beyond``
+    (:func:`splatreg.search.index.nearest`).
     ``box(q, bound) -> (idx, dist, ok)`` (optional,
     :func:`splatreg.search.index.nearest_within` over the same anchors): the box tier, before
     the brute force. Pure, fixed-shape, jit-able (see the module docstring).
