@@ -180,7 +180,7 @@ def _step(objective: Objective, solver: Solver, params: LMParams, scale, hops, c
     m = shared_matches(objective, T_try, ev.warm, jnp.where(first, hops[0], hops[1]),
                        exact=exact)
     ev_try = assemble(objective, T_try, ev.scales, m)
-    accept = first | (finite_step & jnp.isfinite(ev_try.cost_ref) & (ev_try.cost_ref < ev.cost))
+    accept = first | (finite_step & jnp.isfinite(ev_try.cost) & (ev_try.cost_ref < ev.cost))
     step = jnp.where(first, jnp.inf, jnp.linalg.norm(delta / scale))
     decrease = ev.cost - ev_try.cost_ref
     T = jnp.where(accept, T_try, c.T)
