@@ -310,3 +310,29 @@ def test_a_solve_that_ends_above_its_start_is_flagged_not_converged():
     assert info["worse_than_start"] and not info["converged"]
     assert worse_than_start(1.02, 1.0) and not worse_than_start(1.005, 1.0)
     assert not worse_than_start(1.0, float("nan"))
+
+
+def test_first_trip_and_start_cost_match_separate_evaluations():
+    """The loop's first trip is the start pose's evaluation (``cost_history[0]``), and
+    ``start_cost`` (re-assembled from the start's matches, no second search) equals an exact
+    evaluation at the start under the final pose's robust scales; ``max_iters=0`` stops there."""
+    from splatreg.residuals import Truncated
+    from splatreg.solvers.base import evaluate
+
+    target, source, T_gt = synthetic.make_pair("asymmetric", 2000, rotation_deg=6.0, seed=5)
+    objective, _ = prepare_objective([ICP(point_to_plane=True, robust=Truncated())], target,
+                                     source)
+    T0 = jnp.eye(4, dtype=jnp.float32)
+    run = eqx.filter_jit(lm_solve)
+    res = run(objective, T0, None, max_iters=30)
+    ev = eqx.filter_jit(evaluate)
+    final = ev(objective, res.T)
+    np.testing.assert_allclose(float(res.cost_history[0]), float(ev(objective, T0).cost),
+                               rtol=1e-6)
+    np.testing.assert_allclose(float(res.start_cost),
+                               float(ev(objective, T0, final.scales).cost_ref), rtol=1e-6)
+    assert float(res.start_cost) > 2 * float(res.cost)  # the solve moved from a worse start
+    zero = run(objective, T0, None, max_iters=0)
+    assert int(zero.n_iters) == 0 and STOP_REASONS[int(zero.reason)] == "max_iters"
+    np.testing.assert_array_equal(np.asarray(zero.T), np.asarray(T0))
+    assert float(zero.cost) == float(zero.cost_history[0]) == float(res.cost_history[0])
