@@ -25,10 +25,11 @@ its best distance so far (a box of at most 4 cells a side and 256 anchors, certi
 walls);
 (4) the rest (queries far from every anchor, dense boxes), when at most ``max(16, 2^22 / M)``
 rows remain (``M`` anchors), is compared with every anchor 16 rows at a time (brute force), or,
-when more remain, goes through the exact ``search``. Tiers 3 and 4 loop over fixed-size
-chunks, so each is one compiled copy whose trip count follows the number of rows. When tier 1 leaves
-more rows than the tier-2 buffer holds (a first iteration, a large step, or a partial
-overlap's rows off the target surface), those rows alone go through ``search``. Either way
+when more remain, goes through the exact ``search``. Tiers 3 and 4 (and the exact ``search``)
+loop over fixed-size chunks, so each is one compiled copy whose trip count follows the number of
+rows. When tier 1 leaves more rows than the tier-2 buffer holds (a first iteration, a large
+step, or a partial overlap's rows off the target surface), those rows alone go through
+``search``. Either way
 ``search`` runs on the uncertified rows only, ``Q / 16`` at a time (one compiled search shape
 per solve: each extra shape would add seconds to the first call). So the answer always
 equals the exact search's (distances are computed with the same expression; among exactly tied
@@ -204,18 +205,12 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
 def _search_rows(search, q, bad, idx, dist, size: int):
     """The exact ``search`` on the ``bad`` rows of ``q`` only, ``size`` rows per call (one
     compiled search shape, whatever the count: the tier-2 buffer's), into ``(idx, dist)``."""
-    n = jnp.sum(bad)
-    order = jnp.nonzero(bad, size=q.shape[0], fill_value=0)[0]
-    order = jnp.concatenate([order, jnp.zeros((size,), order.dtype)])
-
-    def step(i, carry):
-        rows = lax.dynamic_slice(order, (i * size,), (size,))
-        live = i * size + jnp.arange(size) < n
+    def run(rows, live, carry):
         i3, d3 = search(q[rows])
         return (_scatter(carry[0], rows, i3.astype(jnp.int32), live),
                 _scatter(carry[1], rows, d3.astype(carry[1].dtype), live))
 
-    return lax.fori_loop(0, (n + size - 1) // size, step, (idx, dist))
+    return _in_chunks(bad, size, run, (idx, dist))
 
 
 def _in_chunks(bad, size: int, run, carry, limit=None):
