@@ -14,7 +14,8 @@ A :class:`QualityConfig` passed in is returned unchanged (manual override, no fi
 
 This module is shell-level Python: it reads ``/proc/meminfo`` or ``device.memory_stats()`` and is
 never called inside compiled code. The solver treats a resolved :class:`QualityConfig` as static
-configuration (it is a frozen, hashable dataclass).
+configuration (it is a frozen, hashable dataclass, defined in
+:mod:`splatreg.core.quality_config` so that the solve layer never imports this policy).
 """
 
 from __future__ import annotations
@@ -22,19 +23,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import dataclass
 
-from splatreg.core.validation import check_int
+from splatreg.core.quality_config import QualityConfig
 
 __all__ = ["QualityConfig", "resolve_quality"]
 
-# full-quality defaults (the documented QualityConfig defaults)
-_FULL_N_POINTS = None
-_FULL_JAC_ROW_CHUNK = 32768
-_FULL_SDF_CHUNK = 2048
-_FULL_KNN = 16
-_FULL_MAX_ITERS = 50
-_FULL_REFINE_ITERS = 30
+_FULL = QualityConfig()  # the full-quality knobs
 
 # named presets: (n_points, jac_row_chunk, sdf_chunk_size, knn, max_iters, refine_iters)
 _PRESETS = {
@@ -59,44 +53,6 @@ _DEFAULT_SOURCE_ANCHORS = 2_000_000
 _MIN_CHUNK = 16
 
 _VALID = "'full', 'balanced', 'low', 'auto', None, a float in [0, 1], or a QualityConfig"
-
-
-@dataclass(frozen=True)
-class QualityConfig:
-    """Resolved per-run sizing knobs (the output of :func:`resolve_quality`).
-
-    Attributes:
-        n_points: source-anchor sample size for the SDF / ICP residuals, or ``None`` for *all*
-            anchors (full quality). A residual's own ``n_points`` overrides it.
-        jac_row_chunk: row block of the per-iteration linearisation of the builtin residuals
-            (source samples processed per block when building residuals and Jacobians). Bounds
-            the per-iteration working set with no effect on the result.
-        sdf_chunk_size: per-query row block of the Gaussian-SDF field evaluation.
-        knn: neighbourhood size for anchor-normal estimation.
-        max_iters: default LM iteration count (an explicit ``max_iters=`` wins).
-        refine_iters: default iteration count of the opt-in photometric refinement stage.
-        label: human-readable provenance (``"full"``, ``"auto:cpu 6.0GiB-free -> 0.50"``).
-    """
-
-    n_points: int | None = _FULL_N_POINTS
-    jac_row_chunk: int = _FULL_JAC_ROW_CHUNK
-    sdf_chunk_size: int = _FULL_SDF_CHUNK
-    knn: int = _FULL_KNN
-    max_iters: int = _FULL_MAX_ITERS
-    refine_iters: int = _FULL_REFINE_ITERS
-    label: str = "full"
-
-    def __post_init__(self):
-        if self.n_points is not None:
-            check_int(self.n_points, "QualityConfig.n_points", 1)
-        check_int(self.jac_row_chunk, "QualityConfig.jac_row_chunk", 1)
-        check_int(self.sdf_chunk_size, "QualityConfig.sdf_chunk_size", 1)
-        check_int(self.knn, "QualityConfig.knn", 3)
-        check_int(self.max_iters, "QualityConfig.max_iters", 0)
-        check_int(self.refine_iters, "QualityConfig.refine_iters", 0)
-        if not isinstance(self.label, str):
-            raise ValueError(
-                f"QualityConfig.label: expected a str, got {type(self.label).__name__}")
 
 
 def resolve_quality(quality="full", device=None, *, target_anchors=None, source_anchors=None):
@@ -183,9 +139,9 @@ def _scaled_config(q: float, source_anchors, label: str) -> QualityConfig:
     n = max(_MIN_N_POINTS, int(round(q * base)))
     return QualityConfig(
         n_points=n,
-        knn=_lerp_int(_LOW_KNN, _FULL_KNN, q),
-        max_iters=_lerp_int(_LOW_MAX_ITERS, _FULL_MAX_ITERS, q),
-        refine_iters=_lerp_int(_LOW_REFINE_ITERS, _FULL_REFINE_ITERS, q),
+        knn=_lerp_int(_LOW_KNN, _FULL.knn, q),
+        max_iters=_lerp_int(_LOW_MAX_ITERS, _FULL.max_iters, q),
+        refine_iters=_lerp_int(_LOW_REFINE_ITERS, _FULL.refine_iters, q),
         label=label,
     )
 

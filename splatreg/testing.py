@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
-from splatreg.quality import QualityConfig
+from splatreg.core.quality_config import QualityConfig
 from splatreg.residuals.base import Residual, linearize_jit, rows_jit, dof_of, prepare_state
 
 __all__ = ["assert_residual_jacobian"]

@@ -188,7 +188,8 @@ def test_global_align_recovers_large_rotations_with_noise_and_outliers(rotation_
     diag = float(np.linalg.norm(np.ptp(np.asarray(target.means), axis=0)))
     assert err["rot_deg"] < 3.0, err
     assert err["trans"] < 0.01 * diag, err
-    assert T.shape == (4, 4) and T.dtype == jnp.float32
+    # the type every init registrar returns (feature_align's: test_align_features)
+    assert isinstance(T, np.ndarray) and T.shape == (4, 4) and T.dtype == np.float64
     assert not info["ambiguous"] and info["confidence"] > 0.2, info
     assert info["hypotheses"].shape == (8, 4, 4)
     np.testing.assert_allclose(np.asarray(T), info["hypotheses"][np.argmin(
@@ -268,10 +269,10 @@ def test_global_align_gate_grid(transform):
 
 
 @pytest.mark.slow
-def test_global_align_float64_follows_input():
+def test_global_align_runs_on_float64_inputs():
     target, source, T_gt = _pair(45.0, 8)
     T, _ = global_align(np.asarray(target.means, np.float64), np.asarray(source.means, np.float64))
-    assert T.dtype == jnp.float64
+    assert T.dtype == np.float64
     assert pose_error(np.asarray(T), T_gt)["rot_deg"] < 3.0
 
 

@@ -123,6 +123,7 @@ def test_features_same_input_and_seed_is_bit_identical(crops):
 def test_symmetric_object_is_flagged_ambiguous():
     tgt, src, T_gt = make_pair("symmetric_plain", N, rotation_deg=random_rotation(7), seed=2)
     T, info = feature_align(tgt, src, mode="features", seed=0)
+    assert isinstance(T, np.ndarray) and T.shape == (4, 4) and T.dtype == np.float64  # as global_align
     assert info["ambiguous"] is True
     assert info["confidence"] < 0.2
     assert "sweep" in info["path"]  # the geometric sweep joined to probe the other basins
@@ -177,6 +178,7 @@ def test_robust_registers_and_diagnoses():
     tgt, src, T_gt = make_pair("asymmetric", N, rotation_deg=random_rotation(9), crop=0.3,
                                seed=4)
     T, info = robust_feature_align(tgt, src)
+    assert isinstance(T, np.ndarray) and T.shape == (4, 4) and T.dtype == np.float64
     assert _err(T, T_gt)["rot_deg"] < 2.0 or info["ambiguous"]
     assert info["path"].startswith("robust") and "open3d_fitness" in info["feature"]
 

@@ -45,12 +45,15 @@ def test_documented_module_paths_are_the_moved_modules():
 
 def test_layers_import_downwards_only():
     """A module imports only from its own layer or below, and no private name crosses a
-    package boundary (the README's architecture)."""
+    package boundary (the README's architecture). Imports inside functions count too, except a
+    module ``__getattr__`` serving a documented path from the layer above. The
+    quality policy sits above the solve layer: residuals and solvers take a resolved
+    ``QualityConfig`` (``splatreg.core.quality_config``) and never import the policy."""
     import ast
     from pathlib import Path
 
     layer = {"core": 0, "search": 0, "geometry": 0, "render": 0, "synthetic": 0,
-             "residuals": 1, "solvers": 1, "quality": 1, "testing": 1, "init": 2,
+             "residuals": 1, "solvers": 1, "quality": 2, "testing": 1, "init": 2,
              "pipelines": 3, "io": 4, "cli": 4, "functional": 4, "compile_cache": 0,
              "program_store": 0}
     root = Path(splatreg.__file__).parent
@@ -60,7 +63,12 @@ def test_layers_import_downwards_only():
         if parts[0] in ("__init__", "__main__"):
             continue
         me = parts[0]
-        for node in ast.parse(f.read_text()).body:  # module-level imports
+        tree = ast.parse(f.read_text())
+        shims = {n for fn in tree.body if isinstance(fn, ast.FunctionDef)
+                 and fn.name == "__getattr__" for n in ast.walk(fn)}
+        for node in ast.walk(tree):
+            if node in shims:
+                continue
             if not (isinstance(node, ast.ImportFrom) and node.module
                     and node.module.startswith("splatreg.")):
                 continue

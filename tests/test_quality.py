@@ -21,10 +21,11 @@ def test_full_and_none_are_full_accuracy(free):
     for q in ("full", None, " Full "):
         cfg = resolve_quality(q, target_anchors=20000, source_anchors=20000)
         assert cfg.n_points is None and cfg.label == "full"
-        assert (cfg.knn, cfg.max_iters, cfg.refine_iters) == (
-            qm._FULL_KNN, qm._FULL_MAX_ITERS, qm._FULL_REFINE_ITERS)
-    assert QualityConfig().n_points is qm._FULL_N_POINTS
-    assert QualityConfig().sdf_chunk_size == qm._FULL_SDF_CHUNK
+        assert (cfg.knn, cfg.max_iters, cfg.refine_iters) == (16, 50, 30)
+    full = QualityConfig()  # the documented defaults
+    assert full.n_points is None and full.label == "full"
+    assert (full.jac_row_chunk, full.sdf_chunk_size) == (32768, 2048)
+    assert (full.knn, full.max_iters, full.refine_iters) == (16, 50, 30)
 
 
 def test_presets_bound_the_sample_and_order_the_knobs(free):

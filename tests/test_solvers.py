@@ -275,6 +275,7 @@ def test_bad_inputs_raise_before_solving():
         (dict(T0=np.full((4, 4), np.nan)), "T0"),
         (dict(max_iters=-1), "max_iters"),
         (dict(quality="bogus"), "quality"),
+        (dict(quality="balanced"), r"resolve a policy first.*resolve_quality\(.balanced."),
         (dict(source_mask=np.ones(5, bool)), "source_mask"),
         (dict(target=np.zeros((0, 3), np.float32)), "target points"),
         (dict(source=np.zeros((20, 2), np.float32)), "source points"),

@@ -149,11 +149,12 @@ def feature_align(target, source, *, transform: str = "se3", mode: str = "fast",
             (target RMS radii).
         ambiguity_ratio, min_fitness: the ambiguity test (module docstring).
 
-    Returns ``(T, info)``; ``info["feature"]`` has ``n_keypoints`` (target, source),
-    ``n_correspondences``, ``inliers``, ``inlier_ratio``, ``hypotheses_passed``, ``voxel``
-    (target units), ``scale_prior``, ``fitness``; ``"features"`` adds ``ambiguous``,
-    ``confidence``, ``score`` / ``runner_up_score`` (target units), ``rotation_gap_deg``,
-    ``overlap`` (matched fraction of target, source) and ``path``.
+    Returns ``(T, info)``: ``T`` the ``(4, 4)`` source-to-target transform as a float64
+    ``numpy`` array (as every ``splatreg.init`` registrar); ``info["feature"]`` has
+    ``n_keypoints`` (target, source), ``n_correspondences``, ``inliers``, ``inlier_ratio``,
+    ``hypotheses_passed``, ``voxel`` (target units), ``scale_prior``, ``fitness``; ``"features"``
+    adds ``ambiguous``, ``confidence``, ``score`` / ``runner_up_score`` (target units),
+    ``rotation_gap_deg``, ``overlap`` (matched fraction of target, source) and ``path``.
 
     Raises:
         ValueError: malformed clouds or options.

@@ -385,11 +385,13 @@ def global_align(target_points, source_points, *, transform: str = "se3",
     """Blind SE(3)/Sim(3) basin search: super-Fibonacci rotation sweep + batched trimmed ICP.
 
     Returns ``(T, info)``: ``T`` the ``(4, 4)`` transform taking SOURCE points into the TARGET
-    frame (``[[s R, t], [0, 1]]``, the convention of :func:`splatreg.pipelines.register.register`) as a
-    ``jax.Array`` of the inputs' float dtype. It is a seed for a local solver, typically within a
-    degree of the truth under noise and outliers. **Assumes full overlap**; the algorithm is in
-    the module docstring. Deterministic for a given ``seed``; the compiled program is reused for
-    any cloud sizes with the same options and dtype.
+    frame (``[[s R, t], [0, 1]]``, the convention of :func:`splatreg.pipelines.register.register`)
+    as a float64 ``numpy`` array, the type every ``splatreg.init`` registrar returns
+    (:func:`~splatreg.init.features.feature_align` and the others); the sweep itself runs in the
+    inputs' float dtype. It is a seed for a local solver, typically within a degree of the truth
+    under noise and outliers. **Assumes full overlap**; the algorithm is in the module docstring.
+    Deterministic for a given ``seed``; the compiled program is reused for any cloud sizes with
+    the same options and dtype.
 
     Args:
         target_points, source_points: ``Gaussians`` (their ``means`` are used) or ``(N, 3)``
@@ -451,7 +453,7 @@ def global_align(target_points, source_points, *, transform: str = "se3",
     info.update(initial_scale=rt / rs_unit, n_candidates=int(n_rotations),
                 n_samples=(int(n_samples), int(refine_samples)))
     info["time_s"] = time.perf_counter() - t_start
-    return jnp.asarray(hyps[int(out["best"])], dtype), info
+    return hyps[int(out["best"])], info
 
 
 def _diagnostics(out: dict, hyps: np.ndarray, unit: float, ambiguity_ratio: float) -> dict:

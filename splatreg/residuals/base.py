@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
+from splatreg.core.quality_config import QualityConfig
 from splatreg.residuals.blocks import (
     map_rows, plane_jacobian, point_jacobian, sample_rows, spatial_order,
 )
@@ -335,8 +336,6 @@ class PreparedResidual(Residual):
         return self.linearize(T, state, transform)
 
     def _state(self, target, source, transform):
-        from splatreg.quality import QualityConfig
-
         return prepare_state(self, target, source, quality=QualityConfig(), transform=transform)
 
     def residual(self, T, target, source):

@@ -180,7 +180,7 @@ def _run_engine(core, name, residuals, target, source, T0, *, transform, max_ite
 
 
 def run_optimistix(residuals, target, source, T0=None, *, transform="se3", max_iters=None,
-                   quality="full", target_mask=None, source_mask=None, rtol=1e-8, atol=1e-8,
+                   quality=None, target_mask=None, source_mask=None, rtol=1e-8, atol=1e-8,
                    prepared_target=None):
     """``backend="optimistix"``: same inputs and ``(T, info)`` as :func:`run_lm`."""
     return _run_engine(_optimistix_core, "optimistix", residuals, target, source, T0,
@@ -190,7 +190,7 @@ def run_optimistix(residuals, target, source, T0=None, *, transform="se3", max_i
 
 
 def run_jaxopt(residuals, target, source, T0=None, *, transform="se3", max_iters=None,
-               quality="full", target_mask=None, source_mask=None, xtol=1e-8, gtol=1e-12,
+               quality=None, target_mask=None, source_mask=None, xtol=1e-8, gtol=1e-12,
                prepared_target=None):
     """``backend="jaxopt"``: same inputs and ``(T, info)`` as :func:`run_lm`."""
     return _run_engine(_jaxopt_core, "jaxopt", residuals, target, source, T0,
@@ -221,7 +221,7 @@ def _check_backend(backend) -> str:
 
 
 def solve(residuals, target, source, T0=None, *, transform="se3", backend="builtin",
-          max_iters=None, quality="full", target_mask=None, source_mask=None,
+          max_iters=None, quality=None, target_mask=None, source_mask=None,
           prepared_target=None, **options):
     """The solve entry point: minimise ``residuals`` over the pose of ``source`` in ``target``.
 
@@ -234,7 +234,8 @@ def solve(residuals, target, source, T0=None, *, transform="se3", backend="built
         backend: ``"builtin"`` (default), ``"optimistix"`` or ``"jaxopt"`` (see the module
             docstring for ``"pypose"`` / ``"theseus"`` / ``"gtsam"``).
         max_iters: iteration cap (``None`` = the quality's ``max_iters``).
-        quality: anything :func:`splatreg.quality.resolve_quality` accepts.
+        quality: a resolved :class:`~splatreg.quality.QualityConfig` (``None``: its full-quality
+            defaults); resolve a policy name with :func:`splatreg.quality.resolve_quality`.
         target_mask, source_mask: optional ``(N,)`` bool validity masks (padding False).
         prepared_target: the target's :class:`~splatreg.residuals.target.PreparedTarget`, built
             ahead for these residuals (``None``: built for this solve).

@@ -2,7 +2,7 @@
 
 * :class:`Solver` solves the damped normal equations ``(J^T W J + lambda D) delta = -J^T W r``
   for one step (:class:`DenseSolver` is the default: a dense LU solve of the 6x6 / 7x7 system).
-* :func:`prepare_objective` validates the inputs, resolves the quality policy, builds (or
+* :func:`prepare_objective` validates the inputs, checks the resolved quality, builds (or
   takes) the target's :class:`~splatreg.residuals.target.PreparedTarget` and one source sample
   per sample size, and runs every residual's ``prepare`` **once** with them, returning an
   :class:`Objective` pytree whose ``searches`` name the terms sharing one correspondence search.
@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core.types import Frame, Gaussians
-from splatreg.quality import QualityConfig, resolve_quality
+from splatreg.core.quality_config import QualityConfig
 from splatreg.residuals.base import (
     PreparedResidual, Residual, Truncated, dof_of, mask_of, points_of, resolve_robust, sample_rows,
     spatial_order,
@@ -285,15 +285,6 @@ def _check_requires(res: Residual, i: int, target, source) -> None:
             )
 
 
-def _count(x):
-    if isinstance(x, Gaussians):
-        return len(x)
-    if isinstance(x, Frame):
-        return None if x.point_cloud is None else int(np.shape(x.point_cloud)[0])
-    shape = np.shape(x) if hasattr(x, "shape") else None
-    return int(shape[0]) if shape and len(shape) == 2 else None
-
-
 def _dtype_of(target, source):
     for x in (source, target):
         arr = x.means if isinstance(x, Gaussians) else getattr(x, "point_cloud", x)
@@ -322,7 +313,7 @@ def _rms_radius(p, m):
     return jnp.where(L > 0, L, 1.0)
 
 
-def prepare_objective(residuals, target, source, *, transform: str = "se3", quality="full",
+def prepare_objective(residuals, target, source, *, transform: str = "se3", quality=None,
                       target_mask=None, source_mask=None, prepared_target=None):
     """Validate inputs and prepare every residual once.
 
@@ -330,8 +321,10 @@ def prepare_objective(residuals, target, source, *, transform: str = "se3", qual
         residuals: a :class:`Residual` or a non-empty sequence of them.
         target, source: what the residuals read (``Gaussians``, ``Frame`` or ``(N, 3)`` points).
         transform: ``"se3"`` or ``"sim3"``.
-        quality: anything :func:`splatreg.quality.resolve_quality` accepts (resolved here with
-            the target / source sizes).
+        quality: a resolved :class:`~splatreg.quality.QualityConfig`, or ``None`` for its
+            full-quality defaults. Policy names (``"auto"``, ``"balanced"``, a float) are the
+            pipelines' to resolve (:func:`splatreg.quality.resolve_quality`); the solve layer
+            takes only the result.
         target_mask, source_mask: optional boolean ``(N,)`` validity masks (padded rows False).
         prepared_target: a :class:`~splatreg.residuals.target.PreparedTarget` of ``target``
             built ahead (a :class:`splatreg.Tracker`'s, or one built in a background thread);
@@ -349,10 +342,7 @@ def prepare_objective(residuals, target, source, *, transform: str = "se3", qual
     dof_of(transform)
     for i, r in enumerate(residuals):
         _check_requires(r, i, target, source)
-    if isinstance(quality, QualityConfig):
-        q = quality
-    else:
-        q = resolve_quality(quality, target_anchors=_count(target), source_anchors=_count(source))
+    q = _quality_config(quality)
     prepared = _prepared_target(residuals, target, target_mask, q, prepared_target)
     dtype = _dtype_of(target, source)
     samples = _samples(residuals, source, source_mask, q)
@@ -362,6 +352,17 @@ def prepare_objective(residuals, target, source, *, transform: str = "se3", qual
                       for r in residuals)
     L = _length_scale(source, target, source_mask, dtype)
     return Objective(residuals, states, L, transform, _searches(residuals, states, q)), q
+
+
+def _quality_config(quality):
+    if quality is None:
+        return QualityConfig()
+    if isinstance(quality, QualityConfig):
+        return quality
+    raise ValueError(
+        f"quality: the solvers take a resolved QualityConfig (or None for full quality), got "
+        f"{quality!r}; resolve a policy first, e.g. splatreg.resolve_quality({quality!r}, "
+        f"target_anchors=..., source_anchors=...)")
 
 
 def target_needs(residuals, quality):

@@ -2,7 +2,7 @@
 
 Entry points:
 
-* :func:`run_lm` -- the shell. Validates, resolves quality, prepares every residual once
+* :func:`run_lm` -- the shell. Validates, prepares every residual once
   (:func:`splatreg.solvers.base.prepare_objective`), runs the compiled core and returns
   ``(T, info)`` with plain-Python diagnostics. ``splatreg.register`` calls this (through
   :func:`splatreg.solvers.solve`).
@@ -401,7 +401,7 @@ def prepare_run(residuals, target, source, T0, *, transform, max_iters, quality,
 
 
 def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_iters=None,
-           quality="full", solver: Solver | None = None, target_mask=None, source_mask=None,
+           quality=None, solver: Solver | None = None, target_mask=None, source_mask=None,
            xtol=None, ftol=1e-9, gtol=1e-10, lambda_init=1e-4, coarse=None,
            prepared_target=None):
     """Register ``source`` onto ``target`` with the builtin LM; returns ``(T, info)``.
@@ -412,7 +412,8 @@ def run_lm(residuals, target, source, T0=None, *, transform: str = "se3", max_it
         T0: initial ``(4, 4)`` pose (``None`` = identity); taking source into the target frame.
         transform: ``"se3"`` (dof 6) or ``"sim3"`` (dof 7).
         max_iters: iteration cap; ``None`` takes ``quality.max_iters``.
-        quality: anything :func:`splatreg.quality.resolve_quality` accepts.
+        quality: a resolved :class:`~splatreg.quality.QualityConfig` (``None``: its full-quality
+            defaults); resolve a policy name with :func:`splatreg.quality.resolve_quality`.
         solver: step solver (default :class:`~splatreg.solvers.base.DenseSolver`).
         target_mask, source_mask: optional ``(N,)`` bool validity masks (padding False).
         xtol, ftol, gtol, lambda_init: convergence tolerances and initial damping (traced;

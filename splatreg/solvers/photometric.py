@@ -100,7 +100,7 @@ def solve_ladder(res, tn, sn, Tn, transform, max_iters, ladder):
     ``(levels, T_n, final stats, prepare-done time)``."""
     from splatreg.solvers.base import prepare_objective
 
-    objective, _ = prepare_objective([res], tn, sn, transform=transform, quality="full")
+    objective, _ = prepare_objective([res], tn, sn, transform=transform)
     dtype = jnp.asarray(sn.means).dtype
     sig, level, start = _ladder_schedule(ladder, max_iters)
     jax.block_until_ready(objective)
