@@ -337,3 +337,92 @@ def test_first_trip_and_start_cost_match_separate_evaluations():
     assert int(zero.n_iters) == 0 and STOP_REASONS[int(zero.reason)] == "max_iters"
     np.testing.assert_array_equal(np.asarray(zero.T), np.asarray(T0))
     assert float(zero.cost) == float(zero.cost_history[0]) == float(res.cost_history[0])
+
+
+class _NoBound(ICP):
+    """The default set's ICP without a search bound: every evaluation searches exactly."""
+
+    def search_bound(self, state, scale, stats):
+        return None
+
+
+class _HalfBound(ICP):
+    """A bound below the robust scale: no bounded evaluation certifies, so each one is
+    searched again without the bound."""
+
+    def search_bound(self, state, scale, stats):
+        return 0.5 * scale
+
+
+@pytest.fixture(scope="module")
+def cropped_pair():
+    """A partial overlap: the target loses the side of its points beyond x = 0.2 of its
+    extent, so about a third of the source rows have no counterpart."""
+    target, source, T_gt = synthetic.make_pair("asymmetric", 2000, rotation_deg=6.0,
+                                               noise=0.001, seed=5)
+    tp = np.asarray(target.means)
+    lo, hi = tp[:, 0].min(), tp[:, 0].max()
+    return tp[tp[:, 0] < lo + 0.6 * (hi - lo)], np.asarray(source.means), T_gt
+
+
+def _truncated_objective(pair, cls=ICP):
+    from splatreg.residuals import Truncated
+
+    target, source, T_gt = pair
+    objective, _ = prepare_objective([cls(point_to_plane=True, robust=Truncated())], target,
+                                     source)
+    return objective, jnp.asarray(T_gt, jnp.float32)
+
+
+def test_a_bounded_evaluation_is_certified_and_exact(cropped_pair):
+    """With the truncated ICP's search bound, rows certified beyond it keep a lower bound of
+    their distance instead of being searched, and the assembled evaluation (weights, costs,
+    the adaptive scale) equals the exact one; a bound below the scale is not certified."""
+    from splatreg.residuals.base import SearchBound
+    from splatreg.solvers.base import assemble, evaluate, search_bounds, shared_matches
+
+    objective, T0 = _truncated_objective(cropped_pair)
+    ev = eqx.filter_jit(evaluate)
+    ev0 = ev(objective, T0)
+    T1 = lie.retract(T0, jnp.asarray([2e-3, -1e-3, 1e-3, 2e-3, 0.0, -1e-3], jnp.float32))
+
+    @eqx.filter_jit
+    def bounded(objective, factor):
+        bounds = search_bounds(objective, ev0, T0, jnp.asarray(False))
+        bounds = tuple(b._replace(distance=b.distance * factor) for b in bounds)
+        m = shared_matches(objective, T1, ev0.warm, 1, bounds=bounds)
+        return assemble(objective, T1, ev0.scales, m, bounds)
+
+    got, exact = bounded(objective, 1.0), ev(objective, T1, ev0.scales, ev0.warm)
+    assert bool(got.certified)
+    for name in ("H", "g", "cost", "cost_ref", "scales"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)),
+                                   np.asarray(getattr(exact, name)), rtol=1e-6, err_msg=name)
+    skipped = np.asarray(got.found[0]) < np.asarray(exact.found[0]) * (1 - 1e-6)
+    assert skipped.mean() > 0.1  # the crop's rows off the target were not searched
+    bound = float(search_bounds(objective, ev0, T0, False)[0].distance)
+    assert bound >= 2 * float(ev0.scales[0])
+    low = 0.5 * float(ev0.scales[0]) / bound
+    assert not bool(bounded(objective, low).certified)
+    assert isinstance(search_bounds(objective, ev0, T0, False)[0], SearchBound)
+
+
+@pytest.mark.parametrize("cls", [_NoBound, _HalfBound])
+def test_a_bounded_lm_solve_equals_the_exact_one(cropped_pair, cls):
+    """The truncated ICP's bounded searches change the cost of a solve, not its answer: the
+    pose, cost, iteration count and diagnostics equal those of exact searches (``_NoBound``)
+    and of a bound that never certifies (``_HalfBound``: every trial searched again)."""
+    run = eqx.filter_jit(lm_solve)
+    objective, T_gt = _truncated_objective(cropped_pair)
+    T0 = jnp.eye(4, dtype=jnp.float32)
+    want = run(objective, T0, None, max_iters=30)
+    got = run(_truncated_objective(cropped_pair, cls)[0], T0, None, max_iters=30)
+    assert int(want.n_iters) > 5 and bool(want.converged)
+    assert pose_error(np.asarray(want.T), np.asarray(T_gt))["rot_deg"] < 0.5
+    np.testing.assert_array_equal(np.asarray(got.T), np.asarray(want.T))
+    assert int(got.n_iters) == int(want.n_iters)
+    for name in ("cost", "start_cost", "cost_history"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, name)),
+                                      np.asarray(getattr(want, name)), err_msg=name)
+    for key, v in want.stats[0].items():  # rmse / overlap read every distance: exact too
+        assert float(got.stats[0][key]) == float(v), key

@@ -424,3 +424,26 @@ def test_capped_search_inside_the_warm_search(frac):
     search = lambda x: nearest(index, x, cap)  # noqa: E731
     idx, dist = jax.jit(lambda q, p: wn.warm_nearest(search, g, q, p, beyond=cap))(q, start)
     _check_capped(tp, mask, q, idx, dist, cap)
+
+
+def test_rows_known_beyond_a_bound_keep_their_start_and_a_lower_bound():
+    """warm_match(bound=...): a row whose previous distance, less how far it moved, exceeds the
+    bound keeps its previous anchor with that lower bound as its distance; every other row
+    gets its exact nearest anchor."""
+    from splatreg.residuals.base import SearchBound
+
+    tp, mask, index, g, sp, T = _setup()
+    sp = sp.at[::3].add(jnp.asarray([0.0, 0.0, 0.05], sp.dtype))  # a third off the surface
+    prev, d0 = nearest(index, lie.act(T, sp))
+    T1 = lie.retract(T, jnp.asarray([2e-3, 0, -1e-3, 1e-3, 2e-3, 0], sp.dtype))
+    bound = SearchBound(jnp.asarray(0.02, sp.dtype), T, d0)
+    idx, dist = jax.jit(lambda T1, prev, b: warm_match(_search(index), T1, sp, g, prev, bound=b))(
+        T1, prev, bound)
+    q1 = lie.act(T1, sp)
+    want = _brute(tp, mask, q1)
+    dist = np.asarray(dist, np.float64)
+    skipped = dist < want * (1 - 1e-6)
+    assert 0 < skipped.sum() and (want[skipped] > 0.02).all()
+    np.testing.assert_array_equal(np.asarray(idx)[skipped], np.asarray(prev)[skipped])
+    assert (dist[skipped] > 0.02).all()  # still certified beyond the bound
+    _check(tp, mask, q1[~skipped], np.asarray(idx)[~skipped], dist[~skipped])

@@ -51,6 +51,14 @@ def _sample(n: int, k: int, rng) -> np.ndarray:
     return np.arange(n) if n <= k else np.sort(rng.choice(n, k, replace=False))
 
 
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ordinal ranks of ``x`` (ties in order of appearance), as float64: one stable sort and
+    its inverse permutation."""
+    r = np.empty(x.shape[0], np.float64)
+    r[np.argsort(x, kind="stable")] = np.arange(x.shape[0], dtype=np.float64)
+    return r
+
+
 def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
     """Mean over colour channels of the Spearman correlation of ``a`` and ``b`` (``(n, 3)``);
     channels without spread in either are skipped (``nan`` when none is left)."""
@@ -58,7 +66,7 @@ def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
     for k in range(a.shape[1]):
         if np.ptp(a[:, k]) == 0 or np.ptp(b[:, k]) == 0:
             continue
-        ra, rb = (np.argsort(np.argsort(x[:, k], kind="stable")).astype(np.float64) for x in (a, b))
+        ra, rb = _ranks(a[:, k]), _ranks(b[:, k])
         ra -= ra.mean()
         rb -= rb.mean()
         out.append(float(ra @ rb / np.sqrt((ra @ ra) * (rb @ rb))))

@@ -50,7 +50,7 @@ __all__ = [
     "dof_of", "points_of", "mask_of", "sample_rows", "point_jacobian", "plane_jacobian", "map_rows",
     "anchor_normals", "PreparedResidual", "opt_int", "opt_float", "TargetNeeds",
     "PreparedTarget", "prepare_state", "spatial_order", "SearchResidual", "source_sample",
-    "rows_jit", "linearize_jit",
+    "rows_jit", "linearize_jit", "SearchBound",
 ]
 
 _TRANSFORMS = {"se3": 6, "sim3": 7}
@@ -237,15 +237,40 @@ def opt_float(v, owner: str, name: str, ok=lambda f: f > 0, desc: str = "> 0"):
 # --------------------------------------------------------------------------- search glue
 
 
+class SearchBound(NamedTuple):
+    """A bound on one correspondence search (:meth:`PreparedResidual.search_bound`): its
+    matches must be exact within ``distance``. ``pose`` is the pose of the previous answers and
+    ``dist`` their distances (exact, or lower bounds of the true ones): a row whose distance
+    minus how far it moved since still exceeds ``distance`` is answered without a search."""
+
+    distance: Any
+    pose: Any
+    dist: Any
+
+
+def _known_beyond(q, q_prev, prev, bound: SearchBound):
+    """Rows whose nearest distance is certified above ``bound.distance`` by the triangle
+    inequality (``>= dist - |q - q_prev|``, less a rounding allowance): ``(rows, lower)``."""
+    moved = jnp.sqrt(jnp.sum((q - q_prev) ** 2, -1))
+    d = jnp.asarray(bound.dist, q.dtype)
+    eps = _ROUNDING * jnp.finfo(q.dtype).eps
+    lower = d - moved - eps * (jnp.sqrt(jnp.sum(q * q, -1)) + d + moved)
+    return (prev >= 0) & (lower > bound.distance), lower
+
+
+_ROUNDING = 64  # allowance of _known_beyond, in units of the dtype's epsilon (relative)
+
+
 def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None,
-               entry=None):
+               entry=None, bound: SearchBound | None = None):
     """Nearest target anchor of each ``T``-moved source row: :func:`splatreg.search.warm.warm_nearest`
     from ``prev`` over ``hop`` (``box``: its box tier, :func:`splatreg.search.index.nearest_within`
     over the same index). ``prev`` ``None`` (a first search): from ``entry(q)`` starts
     (:func:`splatreg.search.index.cell_anchor`: near the surface most rows then certify in a
     few hops, far from it the buffers overflow into ``search``), else the exact ``search``;
     rows of ``prev`` at ``-1`` (no start) likewise (only when some row has none). ``hops``: an
-    int or traced."""
+    int or traced. ``bound`` (with a ``prev``): rows certified beyond ``bound.distance`` keep
+    their start, with that certified lower bound as their distance."""
     from splatreg.search.warm import first_nearest, warm_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
@@ -253,12 +278,14 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, 
         if entry is None:
             return first_nearest(search, q)
         prev, hops = entry(q), max(hops, _ENTRY_HOPS)
-    elif entry is not None:  # rows without a start (-1) start from entry(q), as above
+    given = None if bound is None else \
+        _known_beyond(q, lie.act(jnp.asarray(bound.pose, q.dtype), source_points), prev, bound)
+    if entry is not None:  # rows without a start (-1) start from entry(q), as above
         no_start = jnp.any(prev < 0)
         prev = jax.lax.cond(no_start, lambda p: jnp.where(p >= 0, p, entry(q)), lambda p: p,
                             jnp.asarray(prev, jnp.int32))
         hops = jnp.where(no_start, jnp.maximum(hops, _ENTRY_HOPS), hops)
-    return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond, box=box)
+    return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond, box=box, given=given)
 
 
 _ENTRY_HOPS = 2  # tier-1 hops, at least, from cell_anchor starts (about a cell from the row)
@@ -329,6 +356,18 @@ class PreparedResidual(Residual):
     def rejects_beyond(self, state):
         """A distance beyond which this term drops every pair whatever its exact match (``None``:
         it reads every exact match). A shared search may then skip exactness there."""
+        return None
+
+    def search_bound(self, state, scale, stats):
+        """A distance ``B`` within which this term's evaluation needs exact matches, given its
+        robust ``scale`` and diagnostics ``stats`` at the current iterate (``None``, the
+        default: every exact match). The solver then calls ``match(..., bound=SearchBound)``:
+        rows certified beyond ``B`` keep their previous anchor, their distance a lower bound of
+        the true one. It checks that the adaptive robust scale the term picks stays below ``B``
+        (see :func:`splatreg.solvers.base.assemble`) and searches again without a bound when
+        it does not. Only a term whose gate is its match distance and whose rows beyond the
+        robust scale count as a constant (an adaptive
+        :class:`~splatreg.residuals.robust.Truncated`) may return one."""
         return None
 
     def linearize_matched(self, T, state, transform: str, match):

@@ -21,6 +21,11 @@ step cannot lower the cost by pushing points out of range); ``trim`` keeps the c
 of the remaining pairs. Diagnostics: ``rmse`` of the kept pair distances, ``overlap`` the fraction
 of valid source samples whose nearest target point lies within the overlap distance
 (``max_correspondence_distance``, else three median target point spacings).
+
+With an adaptive :class:`~splatreg.residuals.robust.Truncated` kernel (the default set's) and no
+cap, the LM bounds the search a few truncation scales out (:meth:`ICP.search_bound`,
+:meth:`~splatreg.residuals.robust.Truncated.search_bound`): the rows off the overlap, which the
+kernel cuts, stop searching there.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from splatreg.residuals.base import (
     Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, plane_jacobian, opt_float,
     opt_int, point_jacobian, source_sample, warm_match,
 )
+from splatreg.residuals.robust import Truncated, resolve_robust
 from splatreg.search.index import nearest
 
 __all__ = ["ICP", "ICPState"]
@@ -159,16 +165,27 @@ class ICP(SearchResidual):
                                   (state.source_points,) + tuple(match), state.chunk)
         return _select(r, dist, state), J
 
-    def match(self, T, state: ICPState, prev, hops: int = 1, beyond=None):
-        # `beyond`: the cap of every term sharing this search (None when one reads them all)
+    def match(self, T, state: ICPState, prev, hops: int = 1, beyond=None, bound=None):
+        # `beyond`: the cap of every term sharing this search (None when one reads them all);
+        # `bound`: a SearchBound from search_bound's distance (see PreparedResidual)
         return warm_match(lambda q: self._search(state.index, q, beyond), T,
                           state.source_points, state.hop, prev, hops, beyond,
-                          **index_tiers(state.index))
+                          bound=bound, **index_tiers(state.index))
 
     def rejects_beyond(self, state: ICPState):
         # a pair beyond the cap only counts as "beyond the cap" (_select): its distance, its
         # anchor and the overlap test (whose distance is the cap) do not read the exact value
         return state.max_distance
+
+    def search_bound(self, state: ICPState, scale, stats):
+        # an adaptive truncated kernel, no cap and no trim: a row beyond the truncation scale
+        # costs a constant whatever its match. The bound keeps the overlap test's rows exact.
+        kernel = resolve_robust(self.robust)
+        if not (isinstance(kernel, Truncated) and kernel.scale is None
+                and state.max_distance is None and state.trim is None):
+            return None
+        b = kernel.search_bound(scale, stats["overlap_estimate"], stats["trimmed_rmse"])
+        return jnp.maximum(b, state.overlap_distance)
 
 
 def _select(r, dist, state: ICPState) -> Rows:

@@ -123,6 +123,23 @@ class Truncated(RobustKernel):
     def rho(self, e, s):
         return 0.5 * jnp.minimum(e, s) ** 2
 
+    def search_bound(self, scale, overlap, trimmed_rmse):
+        """A distance ``B`` past which the adaptive scale should not need exact distances,
+        from the current iterate's scale, kept fraction ``xi`` (``overlap``) and trimmed RMS.
+
+        Give every row beyond ``B`` the distance ``B`` (its lower bound). The overlap
+        objective over those rows, ``mse(xi') / xi'^(1 + lam)`` for ``xi' > xi``, first rises
+        and then falls, so it stays above its minimum at ``xi`` when it does at both ends: at
+        once (``B^2 > (2 + lam) mse``) and at ``xi' = 1``
+        (``B^2 > mse (xi^-(1 + lam) - xi) / (1 - xi)``, the larger). ``B`` is that with a
+        factor 2 on ``B^2``, and at least twice the scale; the solver checks the bound at each
+        evaluation (:func:`splatreg.solvers.base.assemble`)."""
+        dt = jnp.asarray(scale).dtype
+        xi = jnp.clip(jnp.asarray(overlap, dt), 1e-3, 0.99)
+        ends = (xi ** -(1.0 + self.lam) - xi) / (1.0 - xi)
+        need = jnp.sqrt(2.0 * jnp.maximum(ends, 2.0 + self.lam)) * jnp.asarray(trimmed_rmse, dt)
+        return jnp.maximum(2.0 * jnp.asarray(scale, dt), need)
+
     def irls_weight(self, e, s):
         return (e <= s).astype(e.dtype)
 

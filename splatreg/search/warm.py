@@ -158,7 +158,8 @@ def _scatter(base, rows, vals, live):
     return base.at[jnp.where(live, rows, base.shape[0])].set(vals.astype(base.dtype), mode="drop")
 
 
-def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, box=None):
+def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, box=None,
+                 given=None):
     """Exact nearest anchor of each query ``q (Q, 3)``: ``(idx int32 (Q,), dist (Q,))``.
 
     ``search(q) -> (idx, dist)`` is the exact search over the anchors of ``g``
@@ -170,12 +171,19 @@ def warm_nearest(search, g: HopGraph, q, prev, *, hops: int = 1, beyond=None, bo
     (:func:`splatreg.search.index.nearest`).
     ``box(q, bound) -> (idx, dist, ok)`` (optional,
     :func:`splatreg.search.index.nearest_within` over the same anchors): the box tier, before
-    the brute force. Pure, fixed-shape, jit-able (see the module docstring).
+    the brute force. ``given`` (``(rows (Q,) bool, dist (Q,))``): rows the caller answers
+    itself (:func:`splatreg.residuals.base.warm_match`: rows known to lie beyond its bound);
+    they keep ``prev`` with that ``dist`` and are not searched. Pure, fixed-shape, jit-able
+    (see the module docstring).
     """
     nq = q.shape[0]
     best, d2, ok = _hops(g, g.near, g.r_near, q, jnp.maximum(prev, 0).astype(jnp.int32),
                          _at_least_one(hops), beyond)
     ok = ok & (prev >= 0)
+    if given is not None:
+        rows, gd = given
+        ok, best = ok | rows, jnp.where(rows, prev, best).astype(best.dtype)
+        d2 = jnp.where(rows, jnp.asarray(gd, d2.dtype) ** 2, d2)
     cap_b = max(1, nq // _CAP_B)
 
     def tier2(_):

@@ -26,14 +26,15 @@ import numpy as np
 from splatreg.core.types import Frame, Gaussians
 from splatreg.core.quality_config import QualityConfig
 from splatreg.residuals.base import (
-    PreparedResidual, Residual, Truncated, dof_of, mask_of, points_of, resolve_robust, sample_rows,
-    spatial_order,
+    PreparedResidual, Residual, SearchBound, Truncated, dof_of, mask_of, points_of,
+    resolve_robust, sample_rows, spatial_order,
 )
 from splatreg.residuals.target import PreparedTarget, merge_needs, prepare_target
 
 __all__ = [
     "Solver", "DenseSolver", "NormalEquations", "Objective", "Evaluation", "Search",
-    "prepare_objective", "evaluate", "shared_matches", "assemble", "tangent_scale", "prepared_dtype", "target_needs",
+    "prepare_objective", "evaluate", "search_bounds", "shared_matches", "assemble",
+    "tangent_scale", "prepared_dtype", "target_needs",
 ]
 
 
@@ -104,6 +105,8 @@ class Evaluation(NamedTuple):
     n_valid: Any  # (n_res,) valid rows per residual
     stats: tuple  # per-residual dict of scalar diagnostics
     warm: tuple = ()  # per shared correspondence search: its answers (next search's start)
+    found: tuple = ()  # their distances (lower bounds where a bounded search skipped a row)
+    certified: Any = True  # every bounded search's bound held (see assemble)
 
 
 def tangent_scale(length_scale, dof: int, dtype):
@@ -159,7 +162,7 @@ def _beyond(objective: Objective, search: Search) -> Any:
     return objective.residuals[k].rejects_beyond(objective.states[k])
 
 
-def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
+def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None, bound=None):
     if match is None:
         rows, J = res.linearize(T, state, transform)
     else:
@@ -171,8 +174,12 @@ def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
     e = jnp.sqrt(e2)
     gate = _row_gate(rows, e)
     kernel = resolve_robust(res.robust)
-    s = _robust_scale(kernel, e, m, gate)
+    # under a search bound, a row beyond it holds a lower bound of its distance: the scale
+    # estimate reads the bound itself there (see assemble)
+    s = _robust_scale(kernel, e, m, gate if bound is None else jnp.minimum(gate, bound))
     s_ref = s if ref_scale is None else ref_scale
+    certified = jnp.asarray(True) if bound is None else \
+        ((s < bound) & (s_ref < bound)) | ~jnp.isfinite(bound)
     w = jnp.asarray(res.weight, r.dtype)
     fl = jnp.asarray(rows.floor_value, r.dtype)
     nf = jnp.asarray(rows.n_floor, r.dtype)
@@ -186,7 +193,24 @@ def _one_term(res: Residual, state, T, transform: str, ref_scale, match=None):
     H = jnp.einsum("nki,n,nkj->ij", J, wr, J)
     g = jnp.einsum("nki,n,nk->i", J, wr, r)
     stats = {**rows.stats, **_inlier_stats(kernel, gate, m, s)}
-    return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), stats
+    return H, g, cost_at(s), cost_at(s_ref), s, jnp.sum(m), stats, certified
+
+
+def search_bounds(objective: Objective, ev: Evaluation, T, unbounded) -> tuple:
+    """Per shared search, a :class:`~splatreg.residuals.base.SearchBound` (the distance within
+    which its matches must be exact: the
+    :meth:`~splatreg.residuals.base.PreparedResidual.search_bound` of its one member at the
+    robust scales and diagnostics of ``ev``, the evaluation at pose ``T``, ``inf`` where
+    ``unbounded``; ``ev``'s answers as the previous ones), or ``None`` (static: exact
+    everywhere, or capped by the member's own rejection distance)."""
+    out = []
+    for s, search in enumerate(objective.searches):
+        k = search.members[0]
+        b = None if search.cap is not None or len(search.members) > 1 else \
+            objective.residuals[k].search_bound(objective.states[k], ev.scales[k], ev.stats[k])
+        out.append(None if b is None else
+                   SearchBound(jnp.where(unbounded, jnp.inf, b), T, ev.found[s]))
+    return tuple(out)
 
 
 def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
@@ -205,7 +229,7 @@ def evaluate(objective: Objective, T, ref_scales=None, warm=None, hops: int = 1,
 
 
 def shared_matches(objective: Objective, T, warm=None, hops: int = 1,
-                   exact: bool = True) -> tuple:
+                   exact: bool = True, bounds=None) -> tuple:
     """The correspondences of each of ``objective.searches`` at pose ``T``: one residual
     ``match`` per search, a tuple in their order.
 
@@ -214,28 +238,49 @@ def shared_matches(objective: Objective, T, warm=None, hops: int = 1,
     static, see :func:`splatreg.search.warm.warm_nearest`). ``None`` searches from scratch.
     ``exact=False`` (static) runs each shared search as the residual's
     :meth:`~splatreg.residuals.base.PreparedResidual.approx_match` instead: ``hops`` greedy
-    steps over the target's k-NN lists, no exactness guarantee (a coarse stage).
+    steps over the target's k-NN lists, no exactness guarantee (a coarse stage). ``bounds``
+    (from :func:`search_bounds`, with ``warm`` their answers): a search with a bound is exact
+    only within it.
     """
     out = []
     for s, search in enumerate(objective.searches):
         k0 = search.members[0]
         res, st = objective.residuals[k0], objective.states[k0]
         prev = None if warm is None else warm[s]
-        out.append(res.match(T, st, prev, hops, _beyond(objective, search)) if exact
-                   else res.approx_match(T, st, prev, hops))
+        bound = None if bounds is None else bounds[s]
+        if not exact:
+            out.append(res.approx_match(T, st, prev, hops))
+        elif bound is None:
+            out.append(res.match(T, st, prev, hops, _beyond(objective, search)))
+        else:
+            out.append(res.match(T, st, prev, hops, bound=bound))
     return tuple(out)
 
 
-def assemble(objective: Objective, T, ref_scales, matches: tuple) -> Evaluation:
+def assemble(objective: Objective, T, ref_scales, matches: tuple, bounds=None) -> Evaluation:
     """:func:`evaluate` at pose ``T`` from the shared searches' ``matches``
-    (:func:`shared_matches` at the same pose); terms outside every shared search find their own
-    correspondences. Matches found once at a pose serve several assemblies there (the LM's
-    start cost under its final robust scales)."""
+    (:func:`shared_matches` at the same pose, with the same ``bounds``); terms outside every
+    shared search find their own correspondences. Matches found once at a pose serve several
+    assemblies there (the LM's start cost under its final robust scales).
+
+    A bounded search's term is exact when the robust scale it picks and the reference scale
+    both stay below the bound ``B``: its rows beyond ``B`` (true distance ``>= B``, a lower
+    bound of it returned) then lie beyond either scale and cost the same constant whatever
+    their anchor. With the distances beyond ``B`` replaced by ``B`` (lower bounds), the
+    trimmed-overlap objective is exact below ``B`` and no larger beyond it, so a minimiser
+    found below ``B`` is the exact one.
+    ``Evaluation.certified`` says whether that held for every term; when it did not, the
+    evaluation (costs, weights) is not exact and the caller searches again without bounds. The
+    rows' own diagnostics (``rmse``, ``overlap``) read every distance: exact only unbounded."""
     by_term = {k: m for search, m in zip(objective.searches, matches) for k in search.members}
+    bound_of = {} if bounds is None else \
+        {k: b.distance for search, b in zip(objective.searches, bounds) if b is not None
+         for k in search.members}
     parts = []
     for k, (res, st) in enumerate(zip(objective.residuals, objective.states)):
         ref = None if ref_scales is None else ref_scales[k]
-        parts.append(_one_term(res, st, T, objective.transform, ref, by_term.get(k)))
+        parts.append(_one_term(res, st, T, objective.transform, ref, by_term.get(k),
+                               bound_of.get(k)))
     H = sum(p[0] for p in parts)
     g = sum(p[1] for p in parts)
     terms = jnp.stack([p[2] for p in parts])
@@ -244,7 +289,8 @@ def assemble(objective: Objective, T, ref_scales, matches: tuple) -> Evaluation:
         H=H, g=g, cost=jnp.sum(terms), cost_ref=jnp.sum(terms_ref),
         scales=jnp.stack([jnp.asarray(p[4], T.dtype) for p in parts]), terms=terms,
         n_valid=jnp.stack([p[5] for p in parts]), stats=tuple(p[6] for p in parts),
-        warm=tuple(m[0] for m in matches),
+        warm=tuple(m[0] for m in matches), found=tuple(m[1] for m in matches),
+        certified=jnp.all(jnp.stack([p[7] for p in parts])),
     )
 
 

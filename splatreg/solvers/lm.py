@@ -31,6 +31,10 @@ from the start's matches, without searching again. Terms that search the same ta
 same source sample (the ICP and SDF terms of one solve) share one search per evaluation
 (:func:`~splatreg.solvers.base.evaluate`), warm-started from the previous iterate's answers
 (:mod:`splatreg.search.warm`); shared arrays are passed to the compiled program once.
+A term whose rows beyond its robust scale cost a constant (the default set's truncated ICP) needs
+exact matches only within a bound a few scales out: rows whose previous distance, less how far
+they moved, still exceeds it keep that lower bound unsearched (:func:`trip` checks the bound
+held, and re-evaluates without it where it did not and once at the end).
 
 Coarse to fine (``run_lm(coarse=...)``, what ``register`` uses from a cold start):
 :func:`lm_solve_coarse_to_fine` first solves on every ``stride``-th source row with loose
@@ -61,17 +65,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from splatreg.core import lie
 from splatreg.core.validation import check_max_iters, initial_pose
 from splatreg.program_store import stored_program
 from splatreg.solvers.base import (
-    DenseSolver, Evaluation, NormalEquations, Objective, Solver, assemble, evaluate,
-    prepare_objective, prepared_dtype, shared_matches, tangent_scale,
+    DenseSolver, Objective, Solver, assemble, prepare_objective, prepared_dtype, tangent_scale,
 )
 from splatreg.solvers.lm_report import (
-    CONVERGED_COST, CONVERGED_GRADIENT, CONVERGED_REASONS, CONVERGED_STEP, MAX_ITERS, NONFINITE,
-    RUNNING, STALLED, STOP_REASONS, lm_info, worse_than_start,
+    CONVERGED_GRADIENT, CONVERGED_REASONS, CONVERGED_STEP, MAX_ITERS, RUNNING, STOP_REASONS,
+    lm_info, worse_than_start,
 )
+from splatreg.solvers.lm_trip import Carry, first_carry, no_starts, trip
 
 __all__ = [
     "LMParams", "LMResult", "lm_params", "lm_solve", "run_lm", "STOP_REASONS", "CONVERGED_REASONS",
@@ -79,7 +82,6 @@ __all__ = [
     "auto_coarse_stride", "check_max_iters", "worse_than_start",
 ]
 
-_REJECTED_XTOL_MULT = 100.0  # a rejected step this small (x xtol) also ends the solve
 _XTOL = 1e-6  # default step tolerance (scaled), at least 100 eps of the dtype
 _WARM_LAMBDA = 1e-4  # default initial damping, and a later stage's (it starts at an optimum)
 # Damping floor. With Marquardt's diag(H) scaling a damping of 1e-6 already changes a step by
@@ -141,72 +143,6 @@ class LMResult(NamedTuple):
     start_cost: Any = jnp.nan  # cost at the start pose under the final robust scales
 
 
-class _Carry(NamedTuple):
-    T: Any
-    ev: Evaluation
-    lam: Any
-    it: Any
-    n_acc: Any
-    reason: Any
-    hist: Any
-    step: Any
-    first: Any  # the first trip: it evaluates the start pose
-    start: tuple  # the start pose's matches (shared_matches), once the first trip has run
-
-
-def _damping_diag(H):
-    """Marquardt scaling ``diag(H)``, floored at ``1e-9 max(diag(H))`` so an unconstrained
-    direction (a zero column) still gets damped."""
-    d = jnp.diag(H)
-    return jnp.maximum(d, 1e-9 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
-
-
-def _grad_small(ev: Evaluation, scale, params: LMParams):
-    g = jnp.max(jnp.abs(ev.g * scale))
-    return g <= params.gtol * ev.cost + jnp.finfo(ev.cost.dtype).tiny
-
-
-def _step(objective: Objective, solver: Solver, params: LMParams, scale, hops, c: _Carry,
-          exact: bool = True) -> _Carry:
-    """One trip of the loop: on the first, the evaluation of the start pose (``hops[0]``
-    search hops, every row's start from the carry's ``ev.warm``); then a damped step, its
-    evaluation (``hops[1]``) and the accept / reject test. One body, so the program holds one
-    copy of the correspondence search."""
-    ev, first = c.ev, c.first
-    delta = solver.solve(NormalEquations(ev.H, ev.g, c.lam, _damping_diag(ev.H)))
-    finite_step = jnp.all(jnp.isfinite(delta)) & ~first
-    delta = jnp.where(finite_step, delta, 0)
-    T_try = jnp.where(first, c.T, lie.retract(c.T, delta))
-    m = shared_matches(objective, T_try, ev.warm, jnp.where(first, hops[0], hops[1]),
-                       exact=exact)
-    ev_try = assemble(objective, T_try, ev.scales, m)
-    accept = first | (finite_step & jnp.isfinite(ev_try.cost) & (ev_try.cost_ref < ev.cost))
-    step = jnp.where(first, jnp.inf, jnp.linalg.norm(delta / scale))
-    decrease = ev.cost - ev_try.cost_ref
-    T = jnp.where(accept, T_try, c.T)
-    new_ev = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), ev_try, ev)
-    lam = jnp.where(first, c.lam,
-                    jnp.where(accept, jnp.maximum(c.lam / params.lambda_factor, params.lambda_min),
-                              c.lam * params.lambda_factor))
-    small = jnp.where(accept, params.xtol, _REJECTED_XTOL_MULT * params.xtol)
-    reason = jnp.select(
-        [first & ~jnp.isfinite(ev_try.cost),
-         first & _grad_small(ev_try, scale, params),
-         first,
-         finite_step & (step <= small),
-         accept & (decrease <= params.ftol * ev.cost),
-         accept & _grad_small(new_ev, scale, params),
-         lam > params.lambda_max],
-        [NONFINITE, CONVERGED_GRADIENT, RUNNING, CONVERGED_STEP, CONVERGED_COST,
-         CONVERGED_GRADIENT, STALLED], RUNNING,
-    ).astype(jnp.int32)
-    it = c.it + (~first).astype(jnp.int32)
-    hist = c.hist.at[it].set(new_ev.cost)
-    start = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), m, c.start)
-    return _Carry(T, new_ev, lam, it, c.n_acc + (accept & ~first).astype(jnp.int32), reason,
-                  hist, step, jnp.zeros_like(first), start)
-
-
 def _covariance(H, scale):
     """Inverse of ``H`` when the dimensionless ``S H S`` is well conditioned, else NaN + flag."""
     Hs = H * scale[:, None] * scale[None, :]
@@ -250,11 +186,11 @@ def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True)
     # the start's search: seeds are neighbouring rows' answers, not the rows' own (a few greedy
     # hops each); without seeds, every row starts from scratch (-1)
     hops = (_SEED_HOPS, 1) if exact else (_ENTRY_HOPS, _COARSE_HOPS)
-    seeds = _no_starts(objective) if warm is None else tuple(warm)
+    seeds = no_starts(objective) if warm is None else tuple(warm)
     c = jax.lax.while_loop(
-        lambda c: c.first | ((c.reason == RUNNING) & (c.it < max_iters)),
-        lambda c: _step(objective, solver, params, scale, hops, c, exact),
-        _first_carry(objective, T0, params, max_iters, seeds, exact),
+        lambda c: c.first | c.redo | c.final | ((c.reason == RUNNING) & (c.it < max_iters)),
+        lambda c: trip(objective, solver, params, scale, hops, max_iters, c, exact),
+        first_carry(objective, T0, params, max_iters, seeds, exact),
     )
     reason = jnp.where(c.reason == RUNNING, MAX_ITERS, c.reason)
     cov, ok = _covariance(c.ev.H, scale)
@@ -265,32 +201,7 @@ def _lm_loop(objective, T0, params, max_iters, solver, warm, exact: bool = True)
     return _result(c, reason, cov, ok, converged, start_cost), c.ev.warm
 
 
-def _no_starts(objective: Objective) -> tuple:
-    """``-1`` (no start) for every row of each shared search."""
-    return tuple(jnp.full((objective.states[s.members[0]].source_points.shape[0],), -1, jnp.int32)
-                 for s in objective.searches)
-
-
-def _first_carry(objective, T0, params, max_iters, seeds, exact) -> _Carry:
-    """The carry before the first trip: the start pose, placeholder evaluation and matches of
-    the right structure (zeros; ``H`` the identity, so any solver's step is finite) with the
-    search seeds as ``warm``."""
-    dtype = T0.dtype
-
-    def shapes():
-        m = shared_matches(objective, T0, seeds, 1, exact=exact)
-        return assemble(objective, T0, None, m), m
-
-    ev, m = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(shapes))
-    ev = ev._replace(H=jnp.eye(ev.H.shape[0], dtype=ev.H.dtype), scales=jnp.ones_like(ev.scales),
-                     warm=tuple(jnp.asarray(w, jnp.int32) for w in seeds))
-    zero = jnp.asarray(0, jnp.int32)
-    return _Carry(T0, ev, params.lambda_init, zero, zero, zero + RUNNING,
-                  jnp.full((max_iters + 1,), jnp.nan, dtype), jnp.asarray(jnp.inf, dtype),
-                  jnp.asarray(True), m)
-
-
-def _result(c: _Carry, reason, cov, ok, converged, start_cost) -> LMResult:
+def _result(c: Carry, reason, cov, ok, converged, start_cost) -> LMResult:
     return LMResult(
         T=c.T, cost=c.ev.cost, cost_history=c.hist, n_iters=c.it, n_accepted=c.n_acc,
         reason=reason, converged=converged, damping=c.lam, step_norm=c.step,
