@@ -426,3 +426,28 @@ def test_a_bounded_lm_solve_equals_the_exact_one(cropped_pair, cls):
                                       np.asarray(getattr(want, name)), err_msg=name)
     for key, v in want.stats[0].items():  # rmse / overlap read every distance: exact too
         assert float(got.stats[0][key]) == float(v), key
+
+
+def test_after_a_rejection_the_damping_is_one_the_step_feels():
+    """A rejected step raises the damping to at least a tenth of the smallest eigenvalue ``mu``
+    of the Marquardt-scaled ``D^-1/2 H D^-1/2``: along that eigenvector the step then shrinks
+    by ``mu / (mu + mu / 10)``, where a damping far below ``mu`` gives the same step again."""
+    from splatreg.solvers.lm_trip import _damping_diag, _felt_damping
+
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    A = Q @ np.diag([3e-3, 0.05, 0.4, 1.0, 2.0, 2.5]) @ Q.T
+    s = np.diag(np.exp(rng.normal(size=6)))  # the problem's own units
+    H = jnp.asarray(s @ A @ s / np.sqrt(np.outer(np.diag(A), np.diag(A))), jnp.float64)
+    D = np.asarray(_damping_diag(H))
+    Dh = np.sqrt(D)
+    mu, V = np.linalg.eigh(np.asarray(H) / np.outer(Dh, Dh))
+    g = Dh * V[:, 0]  # the gradient along the scaled problem's weakest direction
+
+    def step(lam):
+        return np.linalg.solve(np.asarray(H) + lam * np.diag(D), -g)
+
+    lam = float(_felt_damping(H))
+    np.testing.assert_allclose(lam, 0.1 * mu[0], rtol=1e-10)
+    np.testing.assert_allclose(step(lam), step(0.0) / 1.1, rtol=1e-8)
+    np.testing.assert_allclose(step(1e-6), step(0.0), rtol=1e-3)  # the old floor: no change

@@ -21,7 +21,9 @@ Each iteration (the four visible steps of ICP, inside the loop):
 3. **solve** ``(J^T W J + lambda diag(D)) delta = -J^T W r`` (Marquardt scaling ``D = diag(H)``,
    floored) with the plugged :class:`~splatreg.solvers.base.Solver`;
 4. **update** ``T <- T @ Exp(delta)`` if the trial cost (under the current robust scales) is
-   lower (then ``lambda /= factor``), else keep ``T`` and ``lambda *= factor``; test convergence.
+   lower (then ``lambda /= factor``), else keep ``T`` and raise ``lambda`` by ``factor``, to at
+   least a tenth of the smallest eigenvalue of the scaled ``D^-1/2 H D^-1/2`` (a smaller damping
+   gives the rejected step again); test convergence.
 
 The trial pose's linearisation is reused as the next iterate's when accepted, so one iteration
 costs one correspondence search and one assembly. The loop's first trip evaluates the start pose

@@ -54,6 +54,15 @@ def _damping_diag(H):
     return jnp.maximum(d, 1e-9 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
 
 
+def _felt_damping(H):
+    """The smallest damping that changes the step: a tenth of the smallest eigenvalue of the
+    Marquardt-scaled ``D^-1/2 H D^-1/2`` (unit diagonal). Below it ``(H + lambda D)`` solves
+    to the same step, so a rejected step would only be tried again unchanged."""
+    d = jnp.sqrt(_damping_diag(H))
+    mu = jnp.linalg.eigvalsh(H / d[:, None] / d[None, :])[0]
+    return 0.1 * jnp.where(jnp.isfinite(mu), jnp.maximum(mu, 0), 0)
+
+
 def _grad_small(ev: Evaluation, scale, params):
     g = jnp.max(jnp.abs(ev.g * scale))
     return g <= params.gtol * ev.cost + jnp.finfo(ev.cost.dtype).tiny
@@ -89,7 +98,7 @@ def trip(objective: Objective, solver: Solver, params, scale, hops, max_iters: i
     new_ev = pick(accept, ev_try, ev)
     lam = jnp.where(first, c.lam,
                     jnp.where(accept, jnp.maximum(c.lam / params.lambda_factor, params.lambda_min),
-                              c.lam * params.lambda_factor))
+                              jnp.maximum(c.lam * params.lambda_factor, _felt_damping(ev.H))))
     small = jnp.where(accept, params.xtol, _REJECTED_XTOL_MULT * params.xtol)
     reason = jnp.select(
         [first & ~jnp.isfinite(ev_try.cost),
