@@ -248,6 +248,9 @@ class SearchBound(NamedTuple):
     dist: Any
 
 
+_ROUNDING = 64  # allowance of _known_beyond, in units of the dtype's epsilon (relative)
+
+
 def _known_beyond(q, q_prev, prev, bound: SearchBound):
     """Rows whose nearest distance is certified above ``bound.distance`` by the triangle
     inequality (``>= dist - |q - q_prev|``, less a rounding allowance): ``(rows, lower)``."""
@@ -256,9 +259,6 @@ def _known_beyond(q, q_prev, prev, bound: SearchBound):
     eps = _ROUNDING * jnp.finfo(q.dtype).eps
     lower = d - moved - eps * (jnp.sqrt(jnp.sum(q * q, -1)) + d + moved)
     return (prev >= 0) & (lower > bound.distance), lower
-
-
-_ROUNDING = 64  # allowance of _known_beyond, in units of the dtype's epsilon (relative)
 
 
 def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None,

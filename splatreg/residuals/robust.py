@@ -129,8 +129,8 @@ class Truncated(RobustKernel):
 
         Give every row beyond ``B`` the distance ``B`` (its lower bound). The overlap
         objective over those rows, ``mse(xi') / xi'^(1 + lam)`` for ``xi' > xi``, first rises
-        and then falls, so it stays above its minimum at ``xi`` when it does at both ends: at
-        once (``B^2 > (2 + lam) mse``) and at ``xi' = 1``
+        and then falls, so it stays above its minimum at ``xi`` when it does at both ends: just
+        past ``xi`` (``B^2 > (2 + lam) mse``) and at ``xi' = 1``
         (``B^2 > mse (xi^-(1 + lam) - xi) / (1 - xi)``, the larger). ``B`` is that with a
         factor 2 on ``B^2``, and at least twice the scale; the solver checks the bound at each
         evaluation (:func:`splatreg.solvers.base.assemble`)."""
