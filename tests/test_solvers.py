@@ -383,7 +383,8 @@ def test_a_bounded_evaluation_is_certified_and_exact(cropped_pair):
 
     objective, T0 = _truncated_objective(cropped_pair)
     ev = eqx.filter_jit(evaluate)
-    ev0 = ev(objective, T0)
+    n = objective.states[0].source_points.shape[0]  # one signature: one compiled evaluation
+    ev0 = ev(objective, T0, jnp.ones(1, jnp.float32), (jnp.full((n,), -1, jnp.int32),))
     T1 = lie.retract(T0, jnp.asarray([2e-3, -1e-3, 1e-3, 2e-3, 0.0, -1e-3], jnp.float32))
 
     @eqx.filter_jit
@@ -407,11 +408,12 @@ def test_a_bounded_evaluation_is_certified_and_exact(cropped_pair):
     assert isinstance(search_bounds(objective, ev0, T0, False)[0], SearchBound)
 
 
-@pytest.mark.parametrize("cls", [_NoBound, _HalfBound])
+@pytest.mark.parametrize("cls", [_HalfBound, pytest.param(_NoBound, marks=pytest.mark.slow)])
 def test_a_bounded_lm_solve_equals_the_exact_one(cropped_pair, cls):
     """The truncated ICP's bounded searches change the cost of a solve, not its answer: the
-    pose, cost, iteration count and diagnostics equal those of exact searches (``_NoBound``)
-    and of a bound that never certifies (``_HalfBound``: every trial searched again)."""
+    pose, cost, iteration count and diagnostics equal those of a bound that never certifies
+    (``_HalfBound``: every trial searched again without it, so every evaluation is exact) and
+    of exact searches throughout (``_NoBound``, in the slow run: one more compile)."""
     run = eqx.filter_jit(lm_solve)
     objective, T_gt = _truncated_objective(cropped_pair)
     T0 = jnp.eye(4, dtype=jnp.float32)
