@@ -17,7 +17,9 @@ Where the cache lives (:func:`cache_root`, never the working directory):
 Entries go into a per-machine subfolder of that root (:func:`machine_tag`: CPU architecture
 and feature flags), so a home folder shared by different machines never serves one machine's
 executables to another. Programs that compile in under ``SPLATREG_CACHE_MIN_COMPILE_SECS``
-seconds (default :data:`DEFAULT_MIN_COMPILE_SECS`) are not written.
+seconds are not written; the default, :data:`DEFAULT_MIN_COMPILE_SECS` (0), writes every
+program: the small kernels a registration compiles for each new size class take 10-70 ms to
+compile and a few milliseconds to load.
 
 Concurrent processes: JAX writes an entry with a plain file write, not an atomic rename. With
 a size bound (``jax_compilation_cache_max_size``, here :data:`DEFAULT_MAX_BYTES`) its cache
@@ -48,8 +50,8 @@ __all__ = ["ENV_DIR", "ENV_MIN_COMPILE", "DEFAULT_MIN_COMPILE_SECS", "DEFAULT_MA
 
 ENV_DIR = "SPLATREG_CACHE_DIR"
 ENV_MIN_COMPILE = "SPLATREG_CACHE_MIN_COMPILE_SECS"
-#: programs compiling faster than this are not written (loading one saves next to nothing)
-DEFAULT_MIN_COMPILE_SECS = 0.1
+#: programs compiling faster than this are not written (0: every program is)
+DEFAULT_MIN_COMPILE_SECS = 0.0
 #: LRU bound of the folder; any bound also turns on JAX's inter-process lock
 DEFAULT_MAX_BYTES = 2 << 30
 _OFF = frozenset({"off", "0", "false", "no", "none"})

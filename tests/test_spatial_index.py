@@ -15,7 +15,8 @@ import splatreg
 from splatreg.core.types import Gaussians
 from splatreg.functional import knn_query as f_knn_query
 from splatreg.functional import nearest as f_nearest
-from splatreg.search.index import SpatialIndex, _knn_jit, build_index, knn_query, nearest
+from splatreg.search.index import (SpatialIndex, _knn_jit, build_index, knn_query, nearest,
+                                   nearest_leaves)
 from splatreg.search.exact import select_k
 
 M, Q = 512, 200
@@ -585,3 +586,34 @@ def test_capped_nearest_is_exact_within_the_cap_and_beyond_it_otherwise(clouds, 
     assert (np.asarray(dist)[~within] > cap).all()
     got = np.linalg.norm(a[np.asarray(idx)].astype(np.float64) - q, axis=1)
     np.testing.assert_allclose(got, np.asarray(dist), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_nearest_leaves_equals_nearest_with_and_without_a_cap(clouds, dtype):
+    """``nearest_leaves`` (the leaf tier alone, queries in their own order) gives
+    :func:`nearest`'s answers: on and off the surface, in shuffled order, with masked anchors,
+    and with a cap (exact within it, an anchor beyond it otherwise)."""
+    a, _, _ = clouds["surface"]
+    a = a.astype(dtype)
+    rng = np.random.default_rng(12)
+    valid = rng.uniform(size=M) < 0.7
+    q = np.concatenate([off_surface_queries(a, rng, kind).astype(dtype)
+                        for kind in ("rot10", "offset", "far")])
+    q = np.concatenate([q, a[:200] + rng.normal(0, 0.002, (200, 3)).astype(dtype)])
+    q = q[rng.permutation(len(q))]  # no spatial order: slower, still exact
+    for mask in (None, valid):
+        index = build_index(jnp.asarray(a), mask=None if mask is None else jnp.asarray(mask))
+        idx, dist = nearest_leaves(index, jnp.asarray(q))
+        assert_knn_exact(a, q, np.asarray(idx)[:, None], np.asarray(dist)[:, None], 1, mask)
+    ref_i, ref_d = nearest(index, jnp.asarray(q))
+    cap = float(np.quantile(np.asarray(ref_d), 0.5))
+    idx, dist = jax.jit(nearest_leaves)(index, jnp.asarray(q), jnp.asarray(cap, dtype))
+    within = np.asarray(ref_d) <= cap
+    np.testing.assert_array_equal(np.asarray(dist)[within], np.asarray(ref_d)[within])
+    assert (np.asarray(dist)[~within] > cap).all() and valid[np.asarray(idx)].all()
+    got = np.linalg.norm(a[np.asarray(idx)].astype(np.float64) - q, axis=1)
+    np.testing.assert_allclose(got, np.asarray(dist), rtol=1e-5, atol=1e-7)
+    empty_i, empty_d = nearest_leaves(index, jnp.zeros((0, 3), dtype))
+    assert empty_i.shape == empty_d.shape == (0,)
+    with pytest.raises(ValueError, match="SpatialIndex"):
+        nearest_leaves(jnp.asarray(a), jnp.asarray(q))

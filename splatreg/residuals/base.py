@@ -262,7 +262,7 @@ def _known_beyond(q, q_prev, prev, bound: SearchBound):
 
 
 def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, box=None,
-               entry=None, bound: SearchBound | None = None):
+               entry=None, bound: SearchBound | None = None, rest=None):
     """Nearest target anchor of each ``T``-moved source row: :func:`splatreg.search.warm.warm_nearest`
     from ``prev`` over ``hop`` (``box``: its box tier, :func:`splatreg.search.index.nearest_within`
     over the same index). ``prev`` ``None`` (a first search): from ``entry(q)`` starts
@@ -270,7 +270,9 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, 
     few hops, far from it the buffers overflow into ``search``), else the exact ``search``;
     rows of ``prev`` at ``-1`` (no start) likewise (only when some row has none). ``hops``: an
     int or traced. ``bound`` (with a ``prev``): rows certified beyond ``bound.distance`` keep
-    their start, with that certified lower bound as their distance."""
+    their start, with that certified lower bound as their distance. ``rest`` (optional, same
+    answers as ``search``): the exact search of the rows the warm tiers leave uncertified
+    (:func:`splatreg.search.index.nearest_leaves`); ``search`` otherwise."""
     from splatreg.search.warm import first_nearest, warm_nearest
 
     q = jax.lax.stop_gradient(lie.act(T, source_points))
@@ -285,23 +287,27 @@ def warm_match(search, T, source_points, hop, prev, hops: int = 1, beyond=None, 
         prev = jax.lax.cond(no_start, lambda p: jnp.where(p >= 0, p, entry(q)), lambda p: p,
                             jnp.asarray(prev, jnp.int32))
         hops = jnp.where(no_start, jnp.maximum(hops, _ENTRY_HOPS), hops)
-    return warm_nearest(search, hop, q, prev, hops=hops, beyond=beyond, box=box, given=given)
+    return warm_nearest(search if rest is None else rest, hop, q, prev, hops=hops,
+                        beyond=beyond, box=box, given=given)
 
 
 _ENTRY_HOPS = 2  # tier-1 hops, at least, from cell_anchor starts (about a cell from the row)
 
 
-def index_tiers(index) -> dict:
+def index_tiers(index, cap=None) -> dict:
     """The keyword arguments of :func:`warm_match` that read ``index`` directly: the box tier
-    (:func:`splatreg.search.index.nearest_within`) and the first search's starts
-    (:func:`splatreg.search.index.cell_anchor`); none for another search structure (the batch
-    path's tiles)."""
-    from splatreg.search.index import SpatialIndex, cell_anchor, nearest_within
+    (:func:`splatreg.search.index.nearest_within`), the first search's starts
+    (:func:`splatreg.search.index.cell_anchor`) and the exact search of the rows left over
+    (:func:`splatreg.search.index.nearest_leaves`, with ``cap``: the source rows are in
+    spatial order, and the rows left over lie mostly off the target); none for another search
+    structure (the batch path's tiles)."""
+    from splatreg.search.index import SpatialIndex, cell_anchor, nearest_leaves, nearest_within
 
     if not isinstance(index, SpatialIndex):
         return {}
     return dict(box=lambda q, bound: nearest_within(index, q, bound),
-                entry=lambda q: cell_anchor(index, q))
+                entry=lambda q: cell_anchor(index, q),
+                rest=lambda q: nearest_leaves(index, q, cap))
 
 
 def greedy_match(T, source_points, hop, prev, hops: int = 4):

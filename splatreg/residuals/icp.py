@@ -170,7 +170,7 @@ class ICP(SearchResidual):
         # `bound`: a SearchBound from search_bound's distance (see PreparedResidual)
         return warm_match(lambda q: self._search(state.index, q, beyond), T,
                           state.source_points, state.hop, prev, hops, beyond,
-                          bound=bound, **index_tiers(state.index))
+                          bound=bound, **index_tiers(state.index, beyond))
 
     def rejects_beyond(self, state: ICPState):
         # a pair beyond the cap only counts as "beyond the cap" (_select): its distance, its

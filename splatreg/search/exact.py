@@ -424,6 +424,22 @@ def _near_anchors(g, qs, k: int, n_sb: int):
     return jnp.sum(run_len, (-2, -1)) >= k
 
 
+def leaf_nearest(g: dict, queries, cap=None):
+    """Exact nearest anchor of each query by the leaf tier alone: ``(ids (Q,), d2 (Q,))``.
+
+    No Hilbert sort and no block tiers: the queries run in their own order, 16 consecutive
+    ones per group, so they should come in spatially coherent order (rows of a spatially
+    sorted cloud). For the few rows a warm search leaves uncertified; :func:`knn_ids` is the
+    search for many unsorted queries near the anchors. ``cap`` as in :func:`knn_ids`. A row
+    finds an anchor whenever the grid holds a valid one (``d2`` is ``inf`` otherwise)."""
+    n, dt = queries.shape[0], queries.dtype
+    state = (jnp.zeros((n, 1), jnp.int32), jnp.full((n, 1), jnp.inf, dt), jnp.zeros((n,), bool))
+    if n == 0:
+        return state[0][:, 0], state[1][:, 0]
+    ids, d2, _ = _leaf_tier(g, queries, 1, state, cap)
+    return ids[:, 0], d2[:, 0]
+
+
 def knn_ids(g: dict, queries, k: int, n_sb: int, cap=None):
     """Exact ``k``-NN of ``queries (Q, 3)`` (with ``cap``: exact for the neighbours within
     ``cap``; a row's other slots hold anchors beyond it, not necessarily the nearest ones).

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.search import grid as _grid
-from splatreg.search.exact import block_knn, knn_ids
+from splatreg.search.exact import block_knn, knn_ids, leaf_nearest
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.core.torch_compat import torch_compat, torch_compat_methods
 from splatreg.program_store import stored_program
@@ -41,8 +41,8 @@ from splatreg.search.radius import (
     _check_radius, _check_bound, _slack, _pow2, _radius_ranges, _box_ranges, _radius_expand, _region_expand, _in_box, _radius_brute, _cat_pairs,
 )
 
-__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest", "nearest_within",
-           "cell_anchor"]
+__all__ = ["SpatialIndex", "build_index", "knn_query", "nearest", "nearest_leaves",
+           "nearest_within", "cell_anchor"]
 
 _GRID_KEYS = ("sx", "sy", "sz", "perm", "start", "leaf_lo", "leaf_hi", "origin",
               "order_shift")
@@ -394,6 +394,28 @@ def nearest(index: SpatialIndex, queries, cap=None):
         raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
     idx, dist, _ = _knn_jit(index, _check_queries(queries, False), 1, cap)
     return idx[:, 0], dist[:, 0]
+
+
+@jax.jit
+def _leaves_jit(index: SpatialIndex, queries, cap=None):
+    q = queries.astype(jnp.result_type(queries.dtype, index.points.dtype))
+    ids, d2 = leaf_nearest(index._grid(), q, cap)
+    return ids, jnp.sqrt(d2)
+
+
+def nearest_leaves(index: SpatialIndex, queries, cap=None):
+    """:func:`nearest` (same answers, same ``cap``) by the leaf tier alone, with the queries
+    in their own order: ``(idx int32 (Q,), dist (Q,))``.
+
+    For a few queries that come in spatially coherent order and mostly lie off the anchors:
+    the rows a warm search (:func:`splatreg.search.warm.warm_nearest`) leaves uncertified. It
+    compiles to a fraction of :func:`nearest`'s program (no Hilbert sort, no block tiers),
+    which matters inside a solve loop; for many unsorted queries near the anchors
+    :func:`nearest` is faster. Pure, jit-able.
+    """
+    if not isinstance(index, SpatialIndex):
+        raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
+    return _leaves_jit(index, _check_queries(queries, False), cap)
 
 
 def _grid_queries(index, queries):

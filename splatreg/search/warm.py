@@ -4,7 +4,8 @@ Between two LM iterations each source sample moves by a fraction of the target's
 so its new nearest target anchor is almost always among the ``K`` nearest anchors of its previous
 one. :func:`warm_nearest` tests exactly those ``K`` candidates (the target's k-NN lists, prepared
 once per solve) and **certifies** each answer; only the queries it cannot certify go through the
-exact :func:`splatreg.search.index.nearest` search.
+caller's exact search (:func:`splatreg.search.index.nearest`, or for source rows in spatial
+order :func:`splatreg.search.index.nearest_leaves`, a much smaller program).
 
 Certificate. Let ``y`` be the previous nearest anchor of query ``q``, ``L(y)`` its k-NN list
 (itself included) and ``R(y)`` the distance from ``y`` to the last anchor of the list, so every
