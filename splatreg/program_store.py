@@ -52,7 +52,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from splatreg import compile_cache
+from splatreg import compile_cache, heap
 
 __all__ = ["FORMAT", "MAX_BYTES", "StoredProgram", "Unkeyable", "stored_program", "program_folder",
            "program_key", "code_fingerprint", "describe_static", "trim"]
@@ -64,6 +64,7 @@ MAX_BYTES = 256 << 20
 _SUFFIX = ".program"
 _LIBRARIES = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "jaxopt", "numpy")
 _log = logging.getLogger(__name__)
+heap.install()  # freed compile heap back to the OS after each long compile (splatreg.heap)
 
 
 class Unkeyable(TypeError):

@@ -1,5 +1,6 @@
 """Anchor normals: PCA exactness, outward orientation on closed shapes (sphere, box, torus),
 agreement with a trained splat's flat Gaussians, the index path and errors."""
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -75,6 +76,22 @@ def test_pca_kernel_recovers_plane_normal_and_keeps_dtype(rng):
     np.testing.assert_allclose(np.abs(np.asarray(n) @ a), 1, atol=1e-4)
     o = orient_away_from(jnp.asarray(p), n, jnp.asarray(np.float32(2.0) - a))
     assert np.all(np.asarray(o) @ a > 0)
+
+
+def test_pca_over_row_blocks_equals_one_block(rng):
+    """More rows than one block (two blocks, the second padded): the same normals as the
+    whole array in one block (float64: the closed-form eigenvector of a nearly isotropic
+    neighbourhood moves by 1e-5 in float32 with the fusion), and each a unit vector."""
+    from splatreg.geometry.normals import _PCA_ROWS, _block_normals
+    from splatreg.search.host import host_self_knn
+
+    p, _ = sphere(_PCA_ROWS + 1000, rng)
+    idx = host_self_knn(p, 8)[1]
+    n = np.asarray(pca_normals(jnp.asarray(p), jnp.asarray(idx)))
+    whole = np.asarray(jax.jit(_block_normals)(jnp.asarray(p), jnp.asarray(idx)))
+    assert n.dtype == np.float64
+    np.testing.assert_allclose(n, whole, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
 
 
 def test_float32_and_gaussians_input(rng):

@@ -447,3 +447,19 @@ def test_rows_known_beyond_a_bound_keep_their_start_and_a_lower_bound():
     np.testing.assert_array_equal(np.asarray(idx)[skipped], np.asarray(prev)[skipped])
     assert (dist[skipped] > 0.02).all()  # still certified beyond the bound
     _check(tp, mask, q1[~skipped], np.asarray(idx)[~skipped], dist[~skipped])
+
+
+def test_left_over_rows_take_the_leaf_tier_on_small_targets_only(monkeypatch):
+    """``index_tiers``: over at most ``LEAF_REST_MAX`` anchors the rows the warm tiers leave go
+    to ``nearest_leaves`` (with the cap), over more to the caller's ``search``; both answer as
+    the exact search does (the far case: most rows overflow into that search)."""
+    import splatreg.residuals.base as rb
+
+    tp, mask, index, g, sp, T = _setup(mask_every=7)
+    T = T.at[:3, 3].add(0.5)
+    q = lie.act(T, sp)
+    assert "rest" in rb.index_tiers(index, 0.1)
+    rest = rb.index_tiers(index, None)["rest"]
+    np.testing.assert_array_equal(np.asarray(rest(q)[1]), np.asarray(nearest(index, q)[1]))
+    monkeypatch.setattr(rb, "LEAF_REST_MAX", tp.shape[0] - 1)
+    assert "rest" not in rb.index_tiers(index) and {"box", "entry"} <= set(rb.index_tiers(index))

@@ -62,9 +62,20 @@ def pca_normals(points, neighbour_idx):
     eigenvalue formula, then the null vector of ``C - lambda_min I`` as the longest cross
     product of its rows), several times faster than a batched ``eigh`` on CPU.
     """
+    from splatreg.search.host import map_chunks
+
+    # row blocks: the gathered (rows, k) planes and 3 x 3 temporaries of one block at a time
+    return map_chunks(lambda xs: _block_normals(points, xs[0]), (neighbour_idx,), _PCA_ROWS)
+
+
+_PCA_ROWS = 1 << 16  # rows per block of pca_normals (about 20 MB of float32 temporaries)
+
+
+def _block_normals(points, neighbour_idx):
+    """:func:`pca_normals` of the rows whose neighbour lists are ``neighbour_idx (B, k)``."""
     k = neighbour_idx.shape[1]
     xs = []
-    for ax in range(3):  # one gather per coordinate: (M, k) planes fuse into the sums below
+    for ax in range(3):  # one gather per coordinate: (B, k) planes fuse into the sums below
         v = points[:, ax][neighbour_idx]
         xs.append(v - jnp.mean(v, axis=1, keepdims=True))
     c = {(i, j): jnp.sum(xs[i] * xs[j], axis=1) / k for i in range(3) for j in range(i, 3)}
@@ -170,7 +181,9 @@ def _given(neighbours, m: int, k: int):
     shape = tuple(getattr(neighbours, "shape", np.shape(neighbours)))
     if len(shape) != 2 or shape[0] != m or shape[1] < k:
         raise ValueError(f"neighbours: expected ({m}, >= {k}) k-NN lists, got {shape}")
-    return jnp.asarray(neighbours)[:, :k].astype(jnp.int32)
+    lists = jnp.asarray(neighbours)
+    lists = lists if shape[1] == k else lists[:, :k]
+    return lists if lists.dtype == jnp.int32 else lists.astype(jnp.int32)
 
 
 def _neighbours(pts, k: int, index) -> np.ndarray:

@@ -297,17 +297,25 @@ _ENTRY_HOPS = 2  # tier-1 hops, at least, from cell_anchor starts (about a cell 
 def index_tiers(index, cap=None) -> dict:
     """The keyword arguments of :func:`warm_match` that read ``index`` directly: the box tier
     (:func:`splatreg.search.index.nearest_within`), the first search's starts
-    (:func:`splatreg.search.index.cell_anchor`) and the exact search of the rows left over
-    (:func:`splatreg.search.index.nearest_leaves`, with ``cap``: the source rows are in
-    spatial order, and the rows left over lie mostly off the target); none for another search
-    structure (the batch path's tiles)."""
+    (:func:`splatreg.search.index.cell_anchor`) and, over at most :data:`LEAF_REST_MAX`
+    anchors, the exact search of the rows left over (:func:`splatreg.search.index.nearest_leaves`
+    with ``cap``: the source rows are in spatial order; a much smaller program than
+    :func:`~splatreg.search.index.nearest`, whose block tiers win on larger targets, where a
+    leaf scan grows with the anchor count); none for another search structure (the batch
+    path's tiles)."""
     from splatreg.search.index import SpatialIndex, cell_anchor, nearest_leaves, nearest_within
 
     if not isinstance(index, SpatialIndex):
         return {}
-    return dict(box=lambda q, bound: nearest_within(index, q, bound),
-                entry=lambda q: cell_anchor(index, q),
-                rest=lambda q: nearest_leaves(index, q, cap))
+    tiers = dict(box=lambda q, bound: nearest_within(index, q, bound),
+                 entry=lambda q: cell_anchor(index, q))
+    if index.points.shape[0] <= LEAF_REST_MAX:
+        tiers["rest"] = lambda q: nearest_leaves(index, q, cap)
+    return tiers
+
+
+#: the largest target (padded anchor rows) whose left-over rows go to the leaf tier alone
+LEAF_REST_MAX = 1 << 17
 
 
 def greedy_match(T, source_points, hop, prev, hops: int = 4):

@@ -221,8 +221,14 @@ def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
 
     m = np.asarray(mask, bool)
     pts = points if neighbours is not None else _parked(points, m)  # lists never cross padding
-    normals, nb = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
-                                          return_neighbours=True, neighbours=neighbours)
+    if neighbours is None:
+        normals, nb = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
+                                              return_neighbours=True)
+    else:  # the given lists are the ones the PCA reads: no host round trip of a copy
+        normals = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
+                                          neighbours=neighbours)
+        k = min(knn, m.size)
+        nb = neighbours if neighbours.shape[1] == k else neighbours[:, :k]
     if not m.all():
         normals = _plus_z_where_padded(normals, jnp.asarray(m))
     return (normals, jnp.asarray(nb, jnp.int32)) if return_neighbours else normals
