@@ -410,8 +410,9 @@ def nearest_leaves(index: SpatialIndex, queries, cap=None):
     For a few queries that come in spatially coherent order and mostly lie off the anchors:
     the rows a warm search (:func:`splatreg.search.warm.warm_nearest`) leaves uncertified. It
     compiles to a fraction of :func:`nearest`'s program (no Hilbert sort, no block tiers),
-    which matters inside a solve loop; for many unsorted queries near the anchors
-    :func:`nearest` is faster. Pure, jit-able.
+    which matters inside a solve loop. :func:`nearest` is faster for many queries near the
+    anchors, and on large indexes: each group of 16 queries reads every leaf's box, so the
+    cost grows with the anchor count. Pure, jit-able.
     """
     if not isinstance(index, SpatialIndex):
         raise ValueError(f"index: expected a SpatialIndex, got {type(index).__name__}")
