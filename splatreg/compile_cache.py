@@ -18,8 +18,8 @@ Entries go into a per-machine subfolder of that root (:func:`machine_tag`: CPU a
 and feature flags), so a home folder shared by different machines never serves one machine's
 executables to another. Programs that compile in under ``SPLATREG_CACHE_MIN_COMPILE_SECS``
 seconds are not written; the default, :data:`DEFAULT_MIN_COMPILE_SECS` (0), writes every
-program: the small kernels a registration compiles for each new size class take 10-70 ms to
-compile and a few milliseconds to load.
+program: even the small kernels a registration compiles for each new size class load faster
+than they compile (the README's sequence results have the numbers).
 
 Concurrent processes: JAX writes an entry with a plain file write, not an atomic rename. With
 a size bound (``jax_compilation_cache_max_size``, here :data:`DEFAULT_MAX_BYTES`) its cache
