@@ -1,5 +1,5 @@
-"""``python -m splatreg`` runs the command line (:func:`splatreg.cli.main`)."""
+"""``python -m splatreg`` runs the command line (:func:`splatreg.cli.run`)."""
 
-from splatreg.cli import main
+from splatreg.cli import run
 
-raise SystemExit(main())
+run()

@@ -1,5 +1,6 @@
 """The command line: info / demo output, JSON, bad input (one stderr line, exit 2)."""
 import json
+import os
 import subprocess
 import sys
 
@@ -179,6 +180,26 @@ def test_python_dash_m_subprocess():
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stdout == ""
     assert len(bad.stderr.splitlines()) == 1 and bad.stderr.startswith("splatreg: error: ")
+
+
+@pytest.mark.parametrize("fast", ["1", "0"])
+def test_process_entry_ends_with_complete_output_and_status(fast):
+    """``splatreg.cli.run`` (the script / ``python -m`` entry) flushes the output and keeps the
+    exit status; it skips the interpreter's shutdown (``atexit`` hooks) unless
+    ``SPLATREG_FAST_EXIT=0``."""
+    path = require_data(SPLATS["kacytran"])
+    code = ("import atexit, sys; atexit.register(lambda: print('atexit ran', file=sys.stderr));"
+            "from splatreg.cli import run; run(sys.argv[1:])")
+    env = dict(os.environ, SPLATREG_FAST_EXIT=fast)
+    for argv, status in (([str(path), "--json"], 0), ([str(path) + ".missing"], 2)):
+        p = subprocess.run([sys.executable, "-c", code, "info", *argv], capture_output=True,
+                           text=True, timeout=120, env=env)
+        assert p.returncode == status, p.stderr
+        assert ("atexit ran" in p.stderr) == (fast == "0")
+        if status == 0:
+            assert json.loads(p.stdout)["count"] == 9080  # every byte of the report arrived
+        else:
+            assert p.stdout == "" and "splatreg: error: " in p.stderr
 
 
 def test_align_and_merge_commands(capsys, tmp_path):

@@ -3,6 +3,6 @@
 registration commands with progress on stderr, :mod:`splatreg.cli.warmup` pre-builds the
 compiled programs into the persistent cache."""
 
-from splatreg.cli.app import build_parser, main
+from splatreg.cli.app import build_parser, main, run
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "main", "run"]

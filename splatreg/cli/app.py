@@ -26,15 +26,18 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from splatreg import __version__, compile_cache
 
-__all__ = ["build_parser", "main", "splat_info", "format_info", "run_demo", "format_demo",
-           "COMMANDS"]
+__all__ = ["build_parser", "main", "run", "splat_info", "format_info", "run_demo", "format_demo",
+           "COMMANDS", "FAST_EXIT_ENV"]
 
 #: exceptions that mean "bad input": reported on one line, exit status 2
 EXPECTED_ERRORS = (FileNotFoundError, ValueError, ImportError, OSError)
 EXIT_BAD_INPUT = 2
+#: ``0`` makes :func:`run` exit through the interpreter's normal shutdown
+FAST_EXIT_ENV = "SPLATREG_FAST_EXIT"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -331,3 +334,28 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("splatreg: interrupted", file=sys.stderr)
         return 130
+
+
+def run(argv=None) -> NoReturn:
+    """The process entry point (the ``splatreg`` script and ``python -m splatreg``): run
+    :func:`main`, flush the standard streams and the logging handlers, and end the process at
+    once with its status (``os._exit``).
+
+    Every command has finished its work and closed its files by then. Skipped is only the
+    interpreter's shutdown, which collects and frees JAX's objects and compiled executables
+    (about 0.3 s per run on a 2-core machine) and runs ``atexit`` hooks. ``SPLATREG_FAST_EXIT=0``
+    keeps the normal shutdown (for a coverage or profiling hook that writes at exit).
+    """
+    import logging
+    import os
+
+    code = main(argv)
+    if os.environ.get(FAST_EXIT_ENV, "1").strip() == "0":
+        raise SystemExit(code)
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed or broken pipe: nothing more can be written
+        pass
+    logging.shutdown()
+    os._exit(code)

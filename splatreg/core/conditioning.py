@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.types import Frame, Gaussians
 
 __all__ = ["Normalizer", "Conditioned", "condition_pair", "make_normalizer", "target_frame",
@@ -226,7 +227,7 @@ def pad_gaussians(g: Gaussians, size: int):
     Padding runs on the host so only the bucketed shape ever reaches a compiled function.
     """
     padded, mask = pad_host(g, size, colors=True)
-    return jax.tree_util.tree_map(jnp.asarray, padded), jnp.asarray(mask)
+    return jax.tree_util.tree_map(to_device, padded), to_device(mask)
 
 
 def pad_host(g: Gaussians, size: int, *, linear: bool = False, colors: bool = False):

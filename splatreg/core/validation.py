@@ -17,6 +17,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.types import (
     Frame, Gaussians, RegisterResult, validate_points, validate_transform,
 )
@@ -192,11 +193,10 @@ def host_points(x, name: str, min_points: int = 1):
 def mask_of(mask, n: int, name: str):
     """A boolean ``(n,)`` validity mask (all True for ``None``); ``ValueError`` on a bad shape."""
     if mask is None:
-        return jnp.ones((n,), bool)
-    mask = jnp.asarray(mask)
-    if mask.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {tuple(mask.shape)}")
-    return mask.astype(bool)
+        return to_device(np.ones((n,), bool))
+    if np.shape(mask) != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {tuple(np.shape(mask))}")
+    return to_device(mask, bool)
 
 
 def initial_pose(T0, dtype):

@@ -61,6 +61,7 @@ import numpy as np
 from jax import lax
 
 from splatreg.core import lie
+from splatreg.core.device import to_device
 from splatreg.core.types import Gaussians, validate_gaussians
 from splatreg.core.validation import check_option, host_points
 from splatreg.init.ambiguity import decide, distinct_best, rotation_angle_cos
@@ -100,7 +101,7 @@ def super_fibonacci_quaternions(n: int, dtype=jnp.float32):
     r, rc = np.sqrt(u), np.sqrt(1.0 - u)
     a, b = (2.0 * math.pi / _PHI) * s, (2.0 * math.pi / _PSI) * s
     q = np.stack([r * np.sin(a), r * np.cos(a), rc * np.sin(b), rc * np.cos(b)], -1)
-    return jnp.asarray(np.where(q[:, :1] < 0, -q, q), dtype)
+    return to_device(np.where(q[:, :1] < 0, -q, q), dtype)
 
 
 def kabsch_umeyama(P, Q, w=None, *, with_scale: bool = False):
@@ -439,11 +440,11 @@ def global_align(target_points, source_points, *, transform: str = "se3",
     rs_unit = rs if transform == "sim3" else rt
     tn = (_sample(tgt, int(refine_samples), rng) - ct) / rt
     sn = (_sample(src, int(refine_samples), rng) - cs) / rs_unit
-    out = _sweep(jnp.asarray(tn, dtype), jnp.asarray(sn, dtype),
+    out = _sweep(to_device(tn, dtype), to_device(sn, dtype),
                  super_fibonacci_quaternions(int(n_rotations), dtype),
-                 jnp.asarray(trim, dtype), jnp.asarray(math.cos(math.radians(gap_deg)), dtype),
-                 jnp.asarray(tau_factor, dtype), jnp.asarray(point_weight, dtype),
-                 jnp.asarray(transform == "sim3", dtype),
+                 to_device(trim, dtype), to_device(math.cos(math.radians(gap_deg)), dtype),
+                 to_device(tau_factor, dtype), to_device(point_weight, dtype),
+                 to_device(transform == "sim3", dtype),
                  n_coarse=int(n_samples), grid=int(grid), k_nn=int(k_nn),
                  icp_iters=int(icp_iters), refine_iters=int(refine_iters),
                  n_refine=int(n_refine))

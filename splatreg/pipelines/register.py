@@ -17,6 +17,7 @@ import numpy as np
 
 from splatreg.core import lie
 from splatreg.core import conditioning as cond
+from splatreg.core.device import to_device
 from splatreg.residuals.rescale import rescale_residual
 from splatreg.core.types import Frame, Gaussians, RegisterResult, concat_gaussians, validate_gaussians
 from splatreg.core.types import validate_transform
@@ -138,12 +139,12 @@ def _solve(residuals, cp: cond.Conditioned, Tn0, *, transform, backend, max_iter
         tn, tmask = tstate.tn, tstate.tmask
         sn, smask = cond.pad_cloud(cp.source)
     scaled = [rescale_residual(r, cp.norm) for r in residuals]
-    dt = jnp.asarray(tn.means if isinstance(tn, Gaussians) else np.zeros(1, np.float32)).dtype
+    dt = tn.means.dtype if isinstance(tn, Gaussians) else np.dtype(np.float32)
     # from a cold start the builtin LM first solves on a strided source sample (coarse to fine)
     # and damps its first steps (steps.COLD_LAMBDA)
     options = {"coarse": "auto", "lambda_init": COLD_LAMBDA} \
         if backend == "builtin" and not warm else {}
-    Tn, info = solve(scaled, tn, sn, jnp.asarray(Tn0, dt), transform=transform,
+    Tn, info = solve(scaled, tn, sn, to_device(Tn0, dt), transform=transform,
                      backend=backend, max_iters=max_iters, quality=q, target_mask=tmask,
                      source_mask=smask, prepared_target=prepared, **options)
     return np.asarray(Tn, np.float64), info

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from splatreg.core import lie
+from splatreg.core.device import to_device
 from splatreg.residuals.target import is_traced
 from splatreg.program_store import stored_program
 
@@ -39,7 +40,7 @@ def spatial_order(points, mask):
 
     if is_traced(points) or is_traced(mask):
         return _grid.sort_perm(_order_keys(points, mask), 3 * _grid._ORDER_BITS + 1)
-    return jnp.asarray(_grid.host_sort_perm(_order_keys(points, mask)))
+    return to_device(_grid.host_sort_perm(_order_keys(points, mask)))
 
 
 @stored_program(name="splatreg.residuals.blocks._order_keys")

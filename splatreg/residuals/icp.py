@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from splatreg.core import lie
+from splatreg.core.device import to_device
 from splatreg.core.validation import check_option
 from splatreg.residuals.base import (
     Rows, SearchResidual, TargetNeeds, dof_of, index_tiers, map_rows, plane_jacobian, opt_float,
@@ -128,9 +129,9 @@ class ICP(SearchResidual):
             source_sample(source, source_mask, self.n_points)
         dt = tp.dtype
         tau = None if self.max_correspondence_distance is None else \
-            jnp.asarray(self.max_correspondence_distance, dt)
-        overlap = tau if tau is not None else _OVERLAP_SPACINGS * _spacing(index, tp, dt)
-        trim = None if self.trim is None else jnp.asarray(self.trim, dt)
+            to_device(self.max_correspondence_distance, dt)
+        overlap = tau if tau is not None else _spacing(index, tp, dt, _OVERLAP_SPACINGS)
+        trim = None if self.trim is None else to_device(self.trim, dt)
         return ICPState(index, tp, normals, sp, sm, tau, trim, overlap, target.hop,
                         chunk=quality.jac_row_chunk)
 
@@ -214,14 +215,15 @@ def _select(r, dist, state: ICPState) -> Rows:
     return Rows(r, keep, stats, n_floor, floor, dist)
 
 
-def _spacing(index, points, dtype):
-    """Typical target point spacing: the index's median-spacing estimate (a bounding-box
-    estimate when every point coincides)."""
-    return _spacing_jit(jnp.asarray(getattr(index, "spacing", 0.0), dtype), points)
+def _spacing(index, points, dtype, factor=1.0):
+    """``factor`` x the typical target point spacing: the index's median-spacing estimate (a
+    bounding-box estimate when every point coincides)."""
+    return _spacing_jit(to_device(getattr(index, "spacing", 0.0), dtype), points,
+                        to_device(factor, dtype))
 
 
 @jax.jit
-def _spacing_jit(s, points):
+def _spacing_jit(s, points, factor):
     ext = jnp.max(points, 0) - jnp.min(points, 0)
     box = (jnp.prod(jnp.maximum(ext, 1e-12)) / points.shape[0]) ** (1 / 3)
-    return jnp.where(s > 0, s, box).astype(s.dtype)
+    return (factor * jnp.where(s > 0, s, box)).astype(s.dtype)

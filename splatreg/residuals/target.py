@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.validation import host_points, mask_of, points_of
 
 __all__ = ["TargetNeeds", "PreparedTarget", "prepare_target", "merge_needs", "anchor_knn",
@@ -204,7 +205,7 @@ def anchor_knn(points, mask, k: int):
         ids = np.repeat(np.arange(n, dtype=np.int32)[:, None], kk, axis=1)
         dist = np.zeros((n, kk), dt)
         ids[valid], dist[valid] = i_v, d_v
-    return jnp.asarray(ids), dist
+    return to_device(ids), dist
 
 
 def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
@@ -222,16 +223,16 @@ def anchor_normals(points, mask, knn: int, orient: str = "propagate", *,
     m = np.asarray(mask, bool)
     pts = points if neighbours is not None else _parked(points, m)  # lists never cross padding
     if neighbours is None:
-        normals, nb = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
+        normals, nb = estimate_anchor_normals(to_device(pts), knn=knn, orient=orient,
                                               return_neighbours=True)
     else:  # the given lists are the ones the PCA reads: no host round trip of a copy
-        normals = estimate_anchor_normals(jnp.asarray(pts), knn=knn, orient=orient,
+        normals = estimate_anchor_normals(to_device(pts), knn=knn, orient=orient,
                                           neighbours=neighbours)
         k = min(knn, m.size)
         nb = neighbours if neighbours.shape[1] == k else neighbours[:, :k]
     if not m.all():
-        normals = _plus_z_where_padded(normals, jnp.asarray(m))
-    return (normals, jnp.asarray(nb, jnp.int32)) if return_neighbours else normals
+        normals = _plus_z_where_padded(normals, to_device(m))
+    return (normals, to_device(nb, jnp.int32)) if return_neighbours else normals
 
 
 @jax.jit

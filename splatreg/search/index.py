@@ -33,6 +33,7 @@ import numpy as np
 
 from splatreg.search import grid as _grid
 from splatreg.search.exact import block_knn, knn_ids, leaf_nearest
+from splatreg.core.device import to_device
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.core.torch_compat import torch_compat, torch_compat_methods
 from splatreg.program_store import stored_program
@@ -107,16 +108,16 @@ def _check_cell(cell, dtype):
         raise ValueError(f"cell: expected a positive scalar voxel edge, got {cell!r}") from e
     if not (math.isfinite(c) and c > 0):
         raise ValueError(f"cell: must be > 0 and finite, got {c!r}")
-    return jnp.asarray(c, dtype)
+    return to_device(c, dtype)
 
 
 def _check_mask(mask, m: int):
     if mask is None:
-        return jnp.ones((m,), bool)
+        return to_device(np.ones((m,), bool))
     shape = tuple(np.shape(mask))
     if shape != (m,):
         raise ValueError(f"mask: expected shape ({m},) (one flag per point), got {shape}")
-    return jnp.asarray(mask).astype(bool)
+    return to_device(mask, bool)
 
 
 def _check_k(k) -> int:
@@ -176,12 +177,12 @@ class SpatialIndex:
     def _init(self, points, cell, mask, spacing=None):
         """Validate and build (``spacing`` given, with a cell: no estimate, see
         :func:`index_with_spacing`)."""
-        pts = jnp.asarray(validate_points(points, "points", allow_empty=False))
+        pts = to_device(validate_points(points, "points", allow_empty=False))
         c = _check_cell(cell, pts.dtype)
         valid = _check_mask(mask, pts.shape[0])
         n_sb = _grid.n_superblocks(pts.shape[0])
-        c = jnp.asarray(jnp.nan if c is None else c, pts.dtype)
-        sp = None if spacing is None else jnp.asarray(spacing, pts.dtype)
+        c = to_device(np.nan if c is None else c, pts.dtype)
+        sp = None if spacing is None else to_device(spacing, pts.dtype)
         spacing, cell_v, grid = _build(pts, valid, c, n_sb, spacing=sp)
         self._set(pts, valid, cell_v, spacing, grid, n_sb)
 

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.types import Frame, Gaussians
 from splatreg.core.quality_config import QualityConfig
 from splatreg.residuals.base import (
@@ -394,7 +395,7 @@ def prepare_objective(residuals, target, source, *, transform: str = "se3", qual
     samples = _samples(residuals, source, source_mask, q)
     states = tuple(_prepare_term(r, prepared, source, q, transform, source_mask, samples)
                    for r in residuals)
-    residuals = tuple(eqx.tree_at(lambda x: x.weight, r, jnp.asarray(r.weight, dtype))
+    residuals = tuple(eqx.tree_at(lambda x: x.weight, r, to_device(r.weight, dtype))
                       for r in residuals)
     L = _length_scale(source, target, source_mask, dtype)
     return Objective(residuals, states, L, transform, _searches(residuals, states, q)), q

@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.validation import check_max_iters, initial_pose
 from splatreg.program_store import stored_program
 from splatreg.solvers.base import (
@@ -119,9 +120,13 @@ def lm_params(dtype=jnp.float32, *, xtol=None, ftol=1e-9, gtol=1e-10, lambda_ini
             raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
     if not isinstance(lambda_factor, jax.core.Tracer) and not lambda_factor > 1:
         raise ValueError(f"lambda_factor: expected > 1, got {lambda_factor!r}")
-    a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    return LMParams(a(jnp.maximum(xtol, 10 * eps)), a(jnp.maximum(ftol, 2 * eps)), a(gtol),
+    a = lambda v: to_device(v, dtype)  # noqa: E731
+    return LMParams(a(_at_least(xtol, 10 * eps)), a(_at_least(ftol, 2 * eps)), a(gtol),
                     a(lambda_init), a(lambda_factor), a(lambda_min), a(lambda_max))
+
+
+def _at_least(v, lo):
+    return jnp.maximum(v, lo) if isinstance(v, jax.core.Tracer) else max(v, lo)
 
 
 class LMResult(NamedTuple):
