@@ -76,3 +76,30 @@ def test_registration_path_compiles_no_conversion_or_eager_operator_programs():
     assert S.pose_error(np.asarray(res.T), T_gt)["rot_deg"] < 1.0
     stray = sorted({n for n in names if n == "stage" or hasattr(lax, n)})
     assert stray == [], f"eager programs on the register path: {stray}"
+
+
+def test_subset_and_concat_gather_on_the_host_like_jax_indexing(rng):
+    from splatreg.core.types import Gaussians, concat_gaussians
+
+    n = 50
+    g = Gaussians(jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+                  jnp.asarray(rng.normal(size=(n, 4)), jnp.float32),
+                  jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+                  jnp.asarray(rng.normal(size=(n,)), jnp.float32),
+                  jnp.asarray(rng.normal(size=(n, 4, 3)), jnp.float32), True,
+                  {"w": jnp.arange(n, dtype=jnp.float32)})
+    idx, mask = np.array([3, 1, 49, 3]), np.arange(n) % 3 == 0
+    leaves = lambda x: jax.tree_util.tree_leaves((x.means, x.quats, x.scales, x.opacities,  # noqa: E731
+                                                  x.colors, x.extras))
+    with traced_programs() as names:
+        parts = [g.subset(idx), g.subset(mask), g.subset(slice(5, 9))]
+        cat = concat_gaussians([g, parts[0]])
+    assert names == []
+    for got, sel in zip(parts, (idx, mask, slice(5, 9))):
+        for a, b in zip(leaves(got), leaves(g)):
+            assert isinstance(a, jax.Array)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[sel])
+    for a, b, c in zip(leaves(cat), leaves(g), leaves(parts[0])):
+        np.testing.assert_array_equal(np.asarray(a), np.concatenate([b, c]))
+    traced = jax.jit(lambda x, i: x.subset(i).means)(g, jnp.asarray(idx))  # traced rows
+    np.testing.assert_array_equal(np.asarray(traced), np.asarray(g.means)[idx])

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import on_host, to_device
+
 Array = Any
 
 __all__ = [
@@ -83,11 +85,22 @@ class Gaussians:
         return dataclasses.replace(self, **changes)
 
     def subset(self, idx) -> "Gaussians":
-        """Rows ``idx`` (an index array or boolean mask) of every per-Gaussian field."""
-        def take(a):
-            return None if a is None else a[idx]
+        """Rows ``idx`` (an index array or boolean mask) of every per-Gaussian field. Concrete
+        fields held on the CPU are gathered by numpy (no compiled program per field shape)."""
+        leaves = [a for a in (self.means, self.quats, self.scales, self.opacities, self.colors,
+                              *(self.extras or {}).values()) if a is not None]
+        host = on_host([*leaves, idx])
+        rows = np.asarray(idx) if host and not isinstance(idx, slice) else idx
 
-        extras = None if self.extras is None else {k: v[idx] for k, v in self.extras.items()}
+        def take(a):
+            if a is None:
+                return None
+            if not host:
+                return a[idx]
+            return np.asarray(a)[rows] if isinstance(a, np.ndarray) else to_device(
+                np.asarray(a)[rows])
+
+        extras = None if self.extras is None else {k: take(v) for k, v in self.extras.items()}
         return Gaussians(
             take(self.means), take(self.quats), take(self.scales), take(self.opacities),
             take(self.colors), self.log_scales, extras,
@@ -272,7 +285,7 @@ def concat_gaussians(gs) -> Gaussians:
     ls = {g.log_scales for g in gs}
     if len(ls) != 1:
         gs = [_to_log_scales(g) for g in gs]
-    cat = lambda xs: jnp.concatenate([jnp.asarray(x) for x in xs], axis=0)  # noqa: E731
+    cat = _concat_rows
     colors = _concat_colors([g.colors for g in gs])
     extras = None
     if all(g.extras is not None for g in gs):
@@ -283,6 +296,14 @@ def concat_gaussians(gs) -> Gaussians:
         cat([jnp.reshape(jnp.asarray(g.opacities), (-1,)) for g in gs]), colors,
         gs[0].log_scales, extras,
     )
+
+
+def _concat_rows(xs):
+    """Row-wise concatenation as a JAX array; by numpy when every part is concrete on the
+    CPU (no compiled program per combination of shapes)."""
+    if on_host(xs):
+        return to_device(np.concatenate([np.asarray(x) for x in xs], axis=0))
+    return jnp.concatenate([jnp.asarray(x) for x in xs], axis=0)
 
 
 def _to_log_scales(g: Gaussians) -> Gaussians:
@@ -296,9 +317,13 @@ def _concat_colors(cols):
         return None
     nd = {np.ndim(c) for c in cols}
     if nd == {2}:
-        return jnp.concatenate([jnp.asarray(c) for c in cols], axis=0)
+        return _concat_rows(cols)
     if 2 in nd:
         raise ValueError("concat_gaussians: cannot mix RGB (N,3) and SH (N,K,3) colours")
     k = max(np.shape(c)[1] for c in cols)
-    padded = [jnp.pad(jnp.asarray(c), ((0, 0), (0, k - np.shape(c)[1]), (0, 0))) for c in cols]
-    return jnp.concatenate(padded, axis=0)
+    widths = lambda c: ((0, 0), (0, k - np.shape(c)[1]), (0, 0))  # noqa: E731
+    if on_host(cols):
+        padded = [np.pad(np.asarray(c), widths(c)) for c in cols]
+    else:
+        padded = [jnp.pad(jnp.asarray(c), widths(c)) for c in cols]
+    return _concat_rows(padded)

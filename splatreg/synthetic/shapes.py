@@ -6,9 +6,9 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Callable, NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.types import Gaussians
 from splatreg.geometry.sh import SH_C0
 from splatreg.synthetic.primitives import (
@@ -224,7 +224,7 @@ def _as_colors(rgb, sh_degree):
 
 
 def _to_jnp(a, dtype):
-    return jnp.asarray(np.asarray(a, dtype=dtype))
+    return to_device(np.asarray(a, dtype=dtype))
 
 
 def splat_from_surface(sample: SurfaceSample, *, seed=0, sh_degree=None,
