@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.types import Gaussians, validate_points
 from splatreg.core.validation import check_option
 from splatreg.core.validation import as_positive_int
@@ -155,12 +156,12 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
         raise ValueError(f"knn: a PCA normal needs at least 3 neighbours, got knn={knn}")
     if orient not in _ORIENT:
         raise ValueError(f"orient: expected one of {_ORIENT}, got {orient!r}")
-    pts_j = jnp.asarray(pts)
+    pts_j = to_device(pts)
     m = int(pts_j.shape[0])
     k = min(knn, m)
     if neighbours is None:
         idx = _neighbours(pts_j, k, index)
-        dev = jnp.asarray(idx)
+        dev = to_device(idx)
     else:  # stays on the device unless the host needs it (propagation, return_neighbours)
         idx, dev = None, _given(neighbours, m, k)
     if orient == "centroid":
@@ -170,7 +171,7 @@ def estimate_anchor_normals(points, knn: int = 16, *, index=None, orient: str = 
         idx = np.asarray(dev, np.int64) if idx is None else idx
         signs = _propagated_signs(np.asarray(pts_j, np.float64), np.asarray(normals, np.float64),
                                   idx)
-        normals = normals * jnp.asarray(signs, normals.dtype)[:, None]
+        normals = to_device(np.asarray(normals) * signs.astype(normals.dtype)[:, None])
     if not return_neighbours:
         return normals
     return normals, (np.asarray(dev, np.int64) if idx is None else idx)
@@ -181,7 +182,7 @@ def _given(neighbours, m: int, k: int):
     shape = tuple(getattr(neighbours, "shape", np.shape(neighbours)))
     if len(shape) != 2 or shape[0] != m or shape[1] < k:
         raise ValueError(f"neighbours: expected ({m}, >= {k}) k-NN lists, got {shape}")
-    lists = jnp.asarray(neighbours)
+    lists = to_device(neighbours)
     lists = lists if shape[1] == k else lists[:, :k]
     return lists if lists.dtype == jnp.int32 else lists.astype(jnp.int32)
 

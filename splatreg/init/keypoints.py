@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.core.conditioning import bucket_size
 from splatreg.init.overlap_icp import Cloud
 from splatreg.core.validation import host_points
@@ -149,7 +150,7 @@ def _radius_table(points, valid, radius):
         return _radius_table_device(points, valid, radius)
     idx, mask = _radius_table_host(np.asarray(points), np.asarray(valid, bool),
                                    np.asarray(radius))
-    return jnp.asarray(idx), jnp.asarray(mask)
+    return to_device(idx), to_device(mask)
 
 
 def _radius_table_host(points: np.ndarray, valid: np.ndarray, radius, first=None):
@@ -271,14 +272,14 @@ def _keypoints(kp: np.ndarray, b: int, voxel: float, dtype, describe: bool = Tru
     # padded rows sit on the first keypoint: masked everywhere (never a neighbour, never a
     # match), with a +z normal
     pad_n = np.broadcast_to(np.asarray([0.0, 0.0, 1.0], dtype), (b - m, 3))
-    normals = jnp.concatenate([jnp.asarray(normals, dtype), jnp.asarray(pad_n)])
+    normals = to_device(np.concatenate([np.asarray(normals, dtype), pad_n]))
     valid = np.arange(b) < m
     pts = np.concatenate([kpd, np.repeat(kpd[:1], b - m, 0)])
-    cloud = Cloud(jnp.asarray(pts), normals, jnp.asarray(valid), None)
+    cloud = Cloud(to_device(pts), normals, to_device(valid), None)
     if not describe:
         return _Keys(cloud, None, m)
     idx, mask = _radius_table_host(pts, valid, _FPFH_RADIUS * voxel, first)
-    return _Keys(cloud, fpfh_features(cloud.points, normals, jnp.asarray(idx), jnp.asarray(mask)),
+    return _Keys(cloud, fpfh_features(cloud.points, normals, to_device(idx), to_device(mask)),
                  m)
 
 

@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from splatreg.core.device import to_device
 from splatreg.core import lie
 
 __all__ = ["Cloud", "Poses", "NNTable", "build_table", "table_nearest", "overlap_icp",
@@ -125,8 +126,8 @@ def build_table(points: np.ndarray, voxel: float, margin: float, dtype=np.float3
     owner = np.concatenate([owner, np.full(_cells_bucket(owner.size) - owner.size, -1, np.int32)])
     fallback = np.concatenate([fallback, np.zeros(_cells_bucket(fallback.size) - fallback.size,
                                                   np.int32)])
-    return NNTable(jnp.asarray(owner), jnp.asarray(fallback), jnp.asarray(lo_ijk * h, dtype),
-                   jnp.asarray(1.0 / h, dtype), jnp.asarray(n, jnp.int32))
+    return NNTable(to_device(owner), to_device(fallback), to_device(lo_ijk * h, dtype),
+                   to_device(1.0 / h, dtype), to_device(n, jnp.int32))
 
 
 _OFFSETS = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)])

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from splatreg.core.device import to_device
 from splatreg.init.keypoints import FeaturesUnavailable, _denormalise, _Frames, _Keys, _Prepared
 from splatreg.init.overlap_icp import Poses, build_table, overlap_icp, overlap_score
 from splatreg.init.global_sweep import super_fibonacci_quaternions
@@ -88,9 +89,9 @@ def _ransac(key, P, Q, valid, n_corr: int, voxel: float, edge_tol: float, n_draw
     dt = P.dtype
     c = int(valid.shape[0])
     max_corr = next(x for x in (c // 4, c // 2, c) if x >= n_corr)  # few compiled sizes
-    out = ransac_hypotheses(key, P, Q, valid, jnp.asarray(_INLIER * voxel, dt),
-                            jnp.asarray(edge_tol, dt), jnp.asarray(3.0 * voxel, dt),
-                            (jnp.asarray(1 / 3, dt), jnp.asarray(3.0, dt)), n_draw=n_draw,
+    out = ransac_hypotheses(key, P, Q, valid, to_device(_INLIER * voxel, dt),
+                            to_device(edge_tol, dt), to_device(3.0 * voxel, dt),
+                            (to_device(1 / 3, dt), to_device(3.0, dt)), n_draw=n_draw,
                             n_hypotheses=n_hypotheses, with_scale=with_scale, max_corr=max_corr)
     return jax.device_get(out)
 
@@ -113,7 +114,7 @@ class _HostPoses(NamedTuple):
         return _HostPoses(self.R[idx], self.t[idx], self.s[idx])
 
     def device(self, dtype) -> Poses:
-        return Poses(*(jnp.asarray(a, dtype) for a in self))
+        return Poses(*(to_device(a, dtype) for a in self))
 
 
 def _cat(*ps: _HostPoses) -> _HostPoses:
@@ -123,16 +124,16 @@ def _cat(*ps: _HostPoses) -> _HostPoses:
 def _rows(k: _Keys, n: int | None = None) -> jax.Array:
     """All ``B`` rows of a cloud, or ``n`` rows spread evenly over its valid keypoints."""
     if n is None or n >= k.m:
-        return jnp.arange(k.cloud.points.shape[0], dtype=jnp.int32) if n is None else \
-            jnp.asarray(np.resize(np.arange(k.m), n), jnp.int32)
-    return jnp.asarray(np.round(np.linspace(0, k.m - 1, n)).astype(np.int32))
+        return to_device(np.arange(k.cloud.points.shape[0], dtype=np.int32)) if n is None else \
+            to_device(np.resize(np.arange(k.m), n), jnp.int32)
+    return to_device(np.round(np.linspace(0, k.m - 1, n)).astype(np.int32))
 
 
 def _distinct_seeds(poses, score, n: int, opts: dict) -> _HostPoses:
     """The ``n`` best pairwise-distinct poses (fixed size: repeats fill the rest)."""
     dt = poses.R.dtype
-    idx, _ = _distinct_jit(poses.R, poses.t, score, jnp.asarray(
-        math.cos(math.radians(opts["gap_deg"])), dt), jnp.asarray(opts["gap_trans"], dt), n=n)
+    idx, _ = _distinct_jit(poses.R, poses.t, score, to_device(
+        math.cos(math.radians(opts["gap_deg"])), dt), to_device(opts["gap_trans"], dt), n=n)
     return _HostPoses.of(poses).take(np.asarray(idx))
 
 
@@ -160,9 +161,9 @@ def _sweep_seeds(ks: _Keys, kt: _Keys, v: float, opts: dict) -> _HostPoses:
     R = lie.quat_to_rotmat(super_fibonacci_quaternions(n, dt))
     init = Poses(R, jnp.zeros((n, 3), dt), jnp.ones(n, dt))
     rows = (_rows(ks, _SWEEP_POINTS), _rows(kt, _SWEEP_POINTS))
-    poses = overlap_icp(init, ks.cloud, kt.cloud, rows, jnp.asarray(_SWEEP_TAU * v, dt),
-                        jnp.asarray(3 * v, dt), iters=int(opts["sweep_iters"]))
-    score, _, _ = overlap_score(poses, ks.cloud, kt.cloud, rows, jnp.asarray(3 * v, dt))
+    poses = overlap_icp(init, ks.cloud, kt.cloud, rows, to_device(_SWEEP_TAU * v, dt),
+                        to_device(3 * v, dt), iters=int(opts["sweep_iters"]))
+    score, _, _ = overlap_score(poses, ks.cloud, kt.cloud, rows, to_device(3 * v, dt))
     return _distinct_seeds(poses, -score, int(opts["sweep_keep"]), opts)
 
 
@@ -179,11 +180,11 @@ def _refine(seeds: _HostPoses, ks: _Keys, kt: _Keys, v: float, opts: dict,
     score at ``2 voxel`` over all keypoints."""
     dt = ks.cloud.points.dtype
     sub = (_rows(ks, _REFINE_POINTS), _rows(kt, _REFINE_POINTS))
-    poses = overlap_icp(seeds.device(dt), ks.cloud, kt.cloud, sub, jnp.asarray(4 * v, dt),
-                        jnp.asarray(_INLIER * v, dt), iters=int(opts["refine_iters"]),
+    poses = overlap_icp(seeds.device(dt), ks.cloud, kt.cloud, sub, to_device(4 * v, dt),
+                        to_device(_INLIER * v, dt), iters=int(opts["refine_iters"]),
                         with_scale=with_scale)
     out = overlap_score(poses, ks.cloud, kt.cloud, (_rows(ks), _rows(kt)),
-                        jnp.asarray(2 * v, dt))
+                        to_device(2 * v, dt))
     return _Refined(_HostPoses.of(poses), *(np.asarray(a, np.float64) for a in out))
 
 
@@ -194,10 +195,10 @@ def _polish(pose: _HostPoses, ks: _Keys, kt: _Keys, v: float, iters: int, with_s
     rows = (_rows(ks), _rows(kt))
     p = pose.device(dt)
     if iters > 0:
-        p = overlap_icp(p, ks.cloud, kt.cloud, rows, jnp.asarray(2 * v, dt), jnp.asarray(v, dt),
+        p = overlap_icp(p, ks.cloud, kt.cloud, rows, to_device(2 * v, dt), to_device(v, dt),
                         iters=iters, with_scale=with_scale)
-    out = overlap_score(p, ks.cloud, kt.cloud, rows, jnp.asarray(_INLIER * v, dt))
-    return _HostPoses.of(p), tuple(float(a[0]) for a in out)
+    out = overlap_score(p, ks.cloud, kt.cloud, rows, to_device(_INLIER * v, dt))
+    return _HostPoses.of(p), tuple(float(np.asarray(a)[0]) for a in out)
 
 
 def _decide(refined: _Refined, ks: _Keys, kt: _Keys, opts: dict):
@@ -306,7 +307,7 @@ def _model_correspondences(model, tn, sn, dtype):
             raise ValueError(f"model: {name} must be integer rows in [0, {n})")
     if not np.all(np.isfinite(w)) or np.any(w < 0):
         raise ValueError("model: weights must be finite and non-negative")
-    return (jnp.asarray(sn[si], dtype), jnp.asarray(tn[ti], dtype), jnp.asarray(w > 0))
+    return (to_device(sn[si], dtype), to_device(tn[ti], dtype), to_device(w > 0))
 
 
 def _learned(model, prep: _Prepared, key, opts, with_scale, args):
