@@ -179,6 +179,8 @@ def test_warmup_builds_the_demo_and_align_programs(capsys):
         pytest.skip("the test session runs without a persistent cache (warmup would use ~)")
     from splatreg import cli
 
+    # programs an earlier test of this worker compiled in-process would not reach XLA again
+    jax.clear_caches()
     assert cli.main(["warmup", "--sizes", "1500", "--json"]) == 0
     out, err = capsys.readouterr()
     report = json.loads(out)
